@@ -18,6 +18,7 @@ servo ID followed by ``Len - 1`` data bytes. An ACK is the bare byte 0x07.
 from __future__ import annotations
 
 import enum
+import functools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -563,12 +564,15 @@ def decode_reply(packet: bytes) -> ReplyPacket:
 
 def decode_registers(address: int, data: bytes) -> dict[str, float]:
     """Every register wholly inside memory ``address .. address+len(data)-1``, in its unit."""
-    end = address + len(data)
     return {
         reg.name: reg.decode(data[reg.address - address : reg.end - address])
-        for reg in REGISTERS
-        if reg.address >= address and reg.end <= end
+        for reg in _registers_within(address, address + len(data))
     }
+
+
+@functools.lru_cache(maxsize=256)
+def _registers_within(start: int, end: int) -> tuple[Register, ...]:
+    return tuple(r for r in REGISTERS if r.address >= start and r.end <= end)
 
 
 @dataclass(frozen=True)

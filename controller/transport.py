@@ -1,0 +1,232 @@
+"""Bytes in and out of a serial line without ever blocking the asyncio event loop.
+
+One class, :class:`SerialTransport`, drives anything pyserial can open: a real tty (a USB-RS485
+adapter or an on-board UART), a pseudo-terminal (the simulator in its own process), or a URL
+handler such as ``sim://`` (the in-process simulator). The port is put in non-blocking mode
+(``timeout=0``, ``write_timeout=0``); reads wait on ``loop.add_reader(port.fileno())`` and so cost
+the loop nothing while the line is quiet. A port without a file descriptor falls back to reads
+in a worker thread with a short poll, so even then nothing blocks the loop.
+
+Linux extras that a real adapter wants and a pty or some USB adapters refuse (they answer
+ENOTTY or EINVAL): kernel RS485 mode (the driver toggles the transmitter) and ``low_latency``
+(FTDI adapters otherwise hold received bytes for up to 16 ms). Both are requested when
+configured and a refusal is logged and tolerated, never fatal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import serial
+import serial.rs485
+import structlog
+
+from controller.errors import TransportError
+
+log = structlog.get_logger(__name__)
+
+#: Poll period of the thread fallback for ports without a file descriptor.
+_THREAD_POLL_S = 0.002
+
+
+@runtime_checkable
+class Transport(Protocol):
+    """The seam between the bus and the line: everything the bus needs, nothing more."""
+
+    name: str
+    baud: int
+
+    async def write(self, data: bytes) -> None:
+        """Queue ``data`` on the line; returns once the OS has taken all of it."""
+
+    async def read(self, max_bytes: int, deadline: float) -> bytes:
+        """Bytes that have arrived (at least one), or ``b""`` once ``loop.time()`` >= deadline."""
+
+    def discard_input(self) -> int:
+        """Drop whatever is waiting in the receive buffer; returns how many bytes."""
+
+    def close(self) -> None:
+        """Release the port. Idempotent."""
+
+
+@dataclass(frozen=True)
+class SerialOptions:
+    """How to open a line (these come from the ``bus`` section of the config)."""
+
+    baud: int = 115200
+    rs485: bool = False  # ask the kernel driver to switch the transmitter (TIOCSRS485)
+    low_latency: bool = True  # ask the driver to hand bytes over at once (ASYNC_LOW_LATENCY)
+
+
+def _with_sim_handler() -> None:
+    # The simulator registers itself with pyserial by package name; importing it is left to
+    # pyserial, so the controller has no import-time dependency on sim/.
+    if "sim" not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append("sim")
+
+
+def open_serial(url: str, options: SerialOptions | None = None) -> serial.SerialBase:
+    """Open ``url`` (a device path, a /dev/pts path or ``sim://...``) in non-blocking mode."""
+    opts = options or SerialOptions()
+    if url.startswith("sim://"):
+        _with_sim_handler()
+    try:
+        port = serial.serial_for_url(url, baudrate=opts.baud, timeout=0, write_timeout=0)
+    except (serial.SerialException, ValueError, OSError) as exc:
+        raise TransportError(
+            f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
+            "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user is in "
+            "the dialout group."
+        ) from exc
+    if opts.rs485:
+        try:
+            port.rs485_mode = serial.rs485.RS485Settings()
+        except (ValueError, NotImplementedError, OSError, AttributeError) as exc:
+            log.warning(
+                "rs485_mode_unavailable",
+                port=url,
+                error=str(exc),
+                hint="fine for a pty or an adapter that switches direction itself",
+            )
+    if opts.low_latency:
+        setter = getattr(port, "set_low_latency_mode", None)
+        if setter is not None:
+            try:
+                setter(True)
+            except (ValueError, NotImplementedError, OSError) as exc:
+                log.info("low_latency_unavailable", port=url, error=str(exc))
+    return port
+
+
+class SerialTransport:
+    """A pyserial port made asyncio-friendly. Use :meth:`open` or wrap an already open port."""
+
+    def __init__(self, port: serial.SerialBase, name: str | None = None) -> None:
+        self._port = port
+        self.name = name or str(port.port or port.name or "serial")
+        self.baud = int(port.baudrate)
+        self._closed = False
+        self._fd: int | None
+        try:
+            self._fd = port.fileno()
+        except (AttributeError, NotImplementedError, OSError, serial.SerialException):
+            self._fd = None
+        if self._fd is not None:
+            port.timeout = 0
+        else:
+            port.timeout = _THREAD_POLL_S
+        port.write_timeout = 0
+
+    @classmethod
+    def open(cls, url: str, options: SerialOptions | None = None) -> SerialTransport:
+        return cls(open_serial(url, options), name=url)
+
+    @property
+    def uses_fd(self) -> bool:
+        """True when reads wait on the port's file descriptor (no thread involved)."""
+        return self._fd is not None
+
+    @property
+    def port(self) -> serial.SerialBase:
+        return self._port
+
+    async def write(self, data: bytes) -> None:
+        self._check_open()
+        view = memoryview(data)
+        while view:
+            try:
+                sent = self._port.write(view)
+            except (serial.SerialException, OSError) as exc:
+                raise TransportError(f"write to {self.name} failed: {exc}") from exc
+            sent = len(view) if sent is None else sent
+            view = view[sent:]
+            if view:
+                await self._wait_writable()
+
+    async def _wait_writable(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self._fd is None:
+            await asyncio.sleep(_THREAD_POLL_S)
+            return
+        ready: asyncio.Future[None] = loop.create_future()
+
+        def wake() -> None:
+            if not ready.done():
+                ready.set_result(None)
+
+        loop.add_writer(self._fd, wake)
+        try:
+            await ready
+        finally:
+            loop.remove_writer(self._fd)
+
+    async def read(self, max_bytes: int, deadline: float) -> bytes:
+        self._check_open()
+        loop = asyncio.get_running_loop()
+        while True:
+            data = self._read_now(max_bytes)
+            if data:
+                return data
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return b""
+            if self._fd is None:
+                data = await loop.run_in_executor(None, self._read_blocking, max_bytes)
+                if data:
+                    return data
+                continue
+            ready: asyncio.Future[None] = loop.create_future()
+
+            def wake(fut: asyncio.Future[None] = ready) -> None:
+                if not fut.done():
+                    fut.set_result(None)
+
+            loop.add_reader(self._fd, wake)
+            timer = loop.call_at(deadline, wake)
+            try:
+                await ready
+            finally:
+                loop.remove_reader(self._fd)
+                timer.cancel()
+
+    def _read_now(self, max_bytes: int) -> bytes:
+        if self._fd is None:
+            return b""
+        try:
+            return bytes(self._port.read(max_bytes))
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"read from {self.name} failed: {exc}") from exc
+
+    def _read_blocking(self, max_bytes: int) -> bytes:
+        try:
+            return bytes(self._port.read(max_bytes))
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"read from {self.name} failed: {exc}") from exc
+
+    def discard_input(self) -> int:
+        self._check_open()
+        dropped = 0
+        try:
+            waiting = int(getattr(self._port, "in_waiting", 0))
+            if waiting:
+                dropped = len(self._port.read(waiting)) if self._fd is not None else waiting
+            reset = getattr(self._port, "reset_input_buffer", None)
+            if reset is not None:
+                reset()
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"flush of {self.name} failed: {exc}") from exc
+        return dropped
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise TransportError(f"serial port {self.name} is closed")
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._port.close()
