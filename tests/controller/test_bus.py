@@ -206,7 +206,7 @@ def test_long_packets_do_not_wait_for_replies_but_occupy_the_line():
     bus = Bus(line, BusConfig(retries=0, timeout_margin_s=0.0))
 
     async def go():
-        await bus.write_goals({i: 10.0 for i in range(1, 25)})
+        await bus.write_goals(dict.fromkeys(range(1, 25), 10.0))
         await bus.transact(p.read_block(1, p.ReplySelect.PRESENT))
 
     run(go())
@@ -239,7 +239,7 @@ def test_cycle_reports_failed_servos_and_reads_the_rest():
     line = ScriptedLine(lambda req: b"" if req[2] in (0, 7) else present_reply(req[2]))
     bus = Bus(line, BusConfig(retries=1, timeout_margin_s=0.0005))
     plan = ReadPlan(tuple(range(1, 9)))
-    result = run(bus.cycle(plan, goals_deg={i: 0.0 for i in range(1, 9)}))
+    result = run(bus.cycle(plan, goals_deg=dict.fromkeys(range(1, 9), 0.0)))
     assert result.failed == (7,)
     assert result.readings[7] is None
     assert all(result.readings[i] is not None for i in range(1, 9) if i != 7)
