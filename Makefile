@@ -30,7 +30,7 @@ pytest: $(STAMP)
 test: lint typecheck pytest
 
 demo: $(STAMP)
-	$(BIN)/python -m sim.demo
+	$(BIN)/python -m controller.demo
 
 bench: $(STAMP)
 	$(BIN)/python bench/bus.py

@@ -74,7 +74,7 @@ def open_serial(url: str, options: SerialOptions | None = None) -> serial.Serial
     if url.startswith("sim://"):
         _with_sim_handler()
     try:
-        port = serial.serial_for_url(url, baudrate=opts.baud, timeout=0, write_timeout=0)
+        port = serial.serial_for_url(url, baudrate=opts.baud, timeout=0)
     except (serial.SerialException, ValueError, OSError) as exc:
         raise TransportError(
             f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
@@ -116,9 +116,12 @@ class SerialTransport:
             self._fd = None
         if self._fd is not None:
             port.timeout = 0
+            port.write_timeout = 0
         else:
+            # In-process handlers without a descriptor take writes at once; their reads poll
+            # in a worker thread.
             port.timeout = _THREAD_POLL_S
-        port.write_timeout = 0
+            port.write_timeout = None
 
     @classmethod
     def open(cls, url: str, options: SerialOptions | None = None) -> SerialTransport:
