@@ -678,7 +678,15 @@ class Framer:
                 continue
             size = OVERHEAD_BYTES + length * count
             if len(buf) < size:
-                break
+                # A header inside junk may claim more bytes than will ever come. If a complete,
+                # valid packet already starts at a later header, the first one was junk.
+                later = self._valid_packet_after(0)
+                if later < 0:
+                    break
+                junk = bytes(buf[:later])
+                out.append(FrameError("junk", junk, f"{later} bytes of an incomplete packet"))
+                del buf[:later]
+                continue
             packet = bytes(buf[:size])
             try:
                 decoded: CommandPacket | LongPacket | ReplyPacket = (
@@ -695,6 +703,28 @@ class Framer:
             out.append(decoded)
             del buf[:size]
         return out
+
+    def _valid_packet_after(self, start: int) -> int:
+        """Offset of the first header after ``start`` that begins a complete, valid packet."""
+        buf = self._buf
+        at = buf.find(self._header, start + 1)
+        while at >= 0:
+            if len(buf) - at >= 7 and not self._shape_problem(
+                buf[at + 2], buf[at + 5], buf[at + 6]
+            ):
+                size = OVERHEAD_BYTES + buf[at + 5] * buf[at + 6]
+                if len(buf) - at >= size:
+                    try:
+                        if self._reply:
+                            decode_reply(bytes(buf[at : at + size]))
+                        else:
+                            decode_command(bytes(buf[at : at + size]))
+                    except ProtocolError:
+                        pass
+                    else:
+                        return at
+            at = buf.find(self._header, at + 1)
+        return -1
 
     def _shape_problem(self, servo_id: int, length: int, count: int) -> str:
         if self._reply:

@@ -323,3 +323,14 @@ def test_wrong_checksum_never_accepted(packet, flip, data):
     framer = p.Framer("reply")
     found = framer.feed(bytes(wire)) + framer.feed(bytes(40))
     assert [f for f in found if isinstance(f, p.ReplyPacket)] == []
+
+
+def test_fake_header_in_junk_does_not_hide_the_next_packet():
+    # A header in junk claiming more bytes than follow must not make the framer wait forever
+    # for a packet that never comes while a real one sits behind it (found by hypothesis).
+    real = p.ReplyPacket(1, 3, 1, b"")
+    framer = p.Framer("reply")
+    found = []
+    for byte in b"\xfd\xdf" + real.encode():
+        found += framer.feed(bytes([byte]))
+    assert [f for f in found if isinstance(f, p.ReplyPacket)] == [real]
