@@ -50,7 +50,7 @@ class BusConfig:
 
     baud: int = 115200
     return_delay_s: float = 100e-6  # register 0x07 code 0; the RS601CR default is unconfirmed
-    timeout_margin_s: float = 0.002  # adapter latency on top of the computed wire time
+    timeout_margin_s: float = 0.005  # adapter and scheduling latency on top of the wire time
     retries: int = 2  # extra attempts after a failed one; 0 disables retrying
     echo: bool = False  # the adapter hears its own transmission: drop it before the reply
     plausibility_check: bool = True

@@ -1,0 +1,216 @@
+"""``wormsim``: the simulated robot as a separate process behind a pseudo-terminal.
+
+    wormsim --pty [--segments N] [--faults FILE] [--wire-time] [--baud B] [--seed S] [--echo]
+
+The first line on stdout is the path of the terminal to open (``/dev/pts/N``), flushed at once;
+nothing else is ever written to stdout. The simulator then answers on that terminal, like servos
+on an RS485 adapter, until SIGTERM or SIGINT (exit status 0). A bad argument or fault scenario
+is one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import heapq
+import os
+import select
+import signal
+import sys
+import time
+import tty
+from collections.abc import Sequence
+from types import FrameType
+from typing import NoReturn
+
+from controller.errors import ConfigError
+from sim.clock import MonotonicClock
+from sim.faults import check_targets, load_scenario
+from sim.params import RobotParams
+from sim.robot import SimRobot
+
+PROG = "wormsim"
+EXIT_USAGE = 2
+_READ_CHUNK = 4096
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line (no usage dump)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Run the simulated peristaltic robot as a fake RS485 servo bus.",
+    )
+    parser.add_argument(
+        "--pty",
+        action="store_true",
+        help="serve on a new pseudo-terminal; its path is the first line on stdout",
+    )
+    parser.add_argument(
+        "--segments", type=_positive_int, default=6, help="number of segments (default 6)"
+    )
+    parser.add_argument("--faults", metavar="FILE", help="YAML fault scenario to inject")
+    parser.add_argument(
+        "--wire-time",
+        action="store_true",
+        help="deliver replies only after their wire time (bytes x 10 / baud + return delay)",
+    )
+    parser.add_argument(
+        "--baud", type=_positive_int, default=115200, help="baud rate for the wire time"
+    )
+    parser.add_argument("--seed", type=_int, default=0, help="seed of the random fault effects")
+    parser.add_argument(
+        "--echo", action="store_true", help="echo the host's bytes back first (one-wire adapter)"
+    )
+    return parser
+
+
+def _error(message: str) -> int:
+    print(f"{PROG}: {message}", file=sys.stderr, flush=True)
+    return EXIT_USAGE
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not args.pty:
+        return _error("nothing to do: give --pty to serve the simulator on a pseudo-terminal")
+    robot = SimRobot(
+        RobotParams(n_segments=args.segments),
+        clock=MonotonicClock(),
+        seed=args.seed,
+        wire_time=args.wire_time,
+        baud=args.baud,
+        echo=args.echo,
+    )
+    if args.faults is not None:
+        try:
+            faults = load_scenario(args.faults)
+            check_targets(faults, robot.n_segments, {s.servo_id for s in robot.servos})
+        except ConfigError as exc:
+            return _error(str(exc))
+        for fault in faults:
+            robot.inject(fault)
+    return serve_pty(robot)
+
+
+class _PtyServer:
+    """One robot behind the master side of a pseudo-terminal."""
+
+    def __init__(self, robot: SimRobot, master: int) -> None:
+        self.robot = robot
+        self.master = master
+        self._late: list[tuple[float, int, bytes]] = []
+        self._seq = 0
+        self.overrun_bytes = 0
+
+    def on_readable(self) -> None:
+        try:
+            data = os.read(self.master, _READ_CHUNK)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno == errno.EIO:  # no slave side open just now
+                time.sleep(0.01)
+                return
+            raise
+        if not data:
+            return
+        start = time.monotonic()
+        for delay, chunk in self.robot.process(data):
+            if delay <= 0.0 and not self._late:
+                self._send(chunk)
+            else:
+                self._seq += 1
+                heapq.heappush(self._late, (start + delay, self._seq, chunk))
+
+    def send_due(self) -> None:
+        now = time.monotonic()
+        while self._late and self._late[0][0] <= now:
+            self._send(heapq.heappop(self._late)[2])
+
+    def wait_s(self) -> float | None:
+        if not self._late:
+            return None
+        return max(0.0, self._late[0][0] - time.monotonic())
+
+    def _send(self, data: bytes) -> None:
+        """Into the terminal; what the client's full input buffer cannot take is lost."""
+        try:
+            written = os.write(self.master, data)
+        except BlockingIOError:
+            written = 0
+        self.overrun_bytes += len(data) - written
+
+
+def serve_pty(robot: SimRobot) -> int:
+    """Open a pseudo-terminal, print its path, answer on it until SIGTERM/SIGINT; exit 0."""
+    master, slave = os.openpty()
+    # Raw on the slave: no echo, no line editing, no CR/LF translation, 8 bit clean. The slave
+    # stays open here too, so the master never reads EIO between two clients.
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    os.set_blocking(master, False)
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_r, False)
+    os.set_blocking(wake_w, False)
+    stopping: list[int] = []
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stopping.append(signum)
+
+    signal.set_wakeup_fd(wake_w)
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    server = _PtyServer(robot, master)
+    print(path, flush=True)
+    ids = [sid for segment in robot.servo_ids for sid in segment]
+    print(
+        f"{PROG}: {robot.n_segments} segments (servo IDs {min(ids)}..{max(ids)}) on {path}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        while not stopping:
+            readable, _, _ = select.select([master, wake_r], [], [], server.wait_s())
+            if wake_r in readable:
+                try:
+                    while os.read(wake_r, 512):
+                        pass
+                except BlockingIOError:
+                    pass
+            if master in readable:
+                server.on_readable()
+            server.send_due()
+    finally:
+        signal.set_wakeup_fd(-1)
+        for fd in (master, slave, wake_r, wake_w):
+            os.close(fd)
+    name = signal.Signals(stopping[0]).name
+    print(f"{PROG}: stopped by {name}", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,891 @@
+"""The simulated robot behind the wire: n segments x 4 servos, the body in its channel, the line.
+
+:class:`SimRobot` takes the host's bytes (``handle``), frames them with the project's codec,
+lets each addressed :class:`~sim.servo.SimServo` act and answer, applies the line faults, and
+returns the bytes the line carries back. Before every packet it integrates the physics up to the
+clock's time (``advance_to``) in fixed ticks, so the same packets at the same clock times always
+give the same bytes.
+
+Per tick, each servo's setpoint slews toward its goal; each segment's FREE angle is the mean of the
+angles its driving servos imply (``implied = 2 sign (setpoint - offset)``; a stuck servo implies
+its locked position; a segment no servo drives is limp and rests where it is); the body moves
+quasi-statically (the model of :mod:`sim.kinematics`: actual angle ``min(free, contact)``,
+friction weights ``mu F`` for pressing segments, the tail moves by minus the weighted median);
+and each servo's shaft goes where the mechanism lets it (``sign theta / 2 + offset``), so a servo
+whose setpoint is beyond the wall loads up and draws current up to stall.
+
+The body step is :class:`_ScalarBody`, the formulas of :meth:`sim.kinematics.Body.advance`
+evaluated on plain floats: for 6 segments numpy's per-call overhead made ``Body.advance`` cost
+about 0.4 ms a sub-step, twenty times the arithmetic, and the control-loop benchmark runs this
+simulator inside its measured cycle. ``tests/sim/test_robot.py`` checks the two agree.
+
+Modelling choices beyond ``DESIGN.md``:
+
+- A dead servo ignores every packet, draws no current and does not drive its joint; its shaft
+  is dragged along by the mechanism (back-driven), unreadable anyway.
+- A segment with a broken link (any of its servos) cannot press: it is not stopped by the wall
+  (the body shifts sideways instead) and has only the casters' drag; the broken servo turns
+  freely to its setpoint.
+- Slow replies are held back: ``handle`` returns only bytes whose time has come on the clock;
+  the rest come out of a later ``handle`` or ``poll``. Transports that model time themselves use
+  ``process``, which gives every chunk with its delay.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from controller.errors import ConfigError
+from controller.protocol import (
+    BITS_PER_BYTE,
+    BROADCAST_ID,
+    MAX_SERVO_ID,
+    MIN_SERVO_ID,
+    CommandFlag,
+    CommandPacket,
+    FrameError,
+    Framer,
+    LongPacket,
+    ReplyPacket,
+    TorqueMode,
+    return_delay_s,
+)
+from sim.clock import Clock, MonotonicClock
+from sim.faults import Fault, FaultKind, check_targets
+from sim.params import SERVOS_PER_SEGMENT, RobotParams
+from sim.servo import SimAssumptions, SimServo
+
+
+@dataclass(frozen=True)
+class JointCalibration:
+    """How one servo's position follows its segment's angle: ``sign * theta / 2 + offset``."""
+
+    sign: int
+    offset_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.sign not in (1, -1):
+            raise ValueError(f"sign must be +1 or -1, got {self.sign}")
+
+    def servo_deg(self, segment_angle_deg: float) -> float:
+        """Servo position for a segment angle."""
+        return self.sign * segment_angle_deg * 0.5 + self.offset_deg
+
+    def segment_deg(self, servo_deg: float) -> float:
+        """Segment angle implied by a servo position."""
+        return 2.0 * self.sign * (servo_deg - self.offset_deg)
+
+
+#: Servo order within a segment.
+SERVO_SLOTS: tuple[str, ...] = ("near_a", "near_c", "far_a", "far_c")
+#: The simulator's joint calibration (the controller's default calibration mirrors it): A joints
+#: turn by +theta/2, C joints by -theta/2, mirrored on the far side; offsets 0.
+DEFAULT_CALIBRATION: tuple[JointCalibration, ...] = (
+    JointCalibration(+1),
+    JointCalibration(-1),
+    JointCalibration(-1),
+    JointCalibration(+1),
+)
+
+
+def default_servo_ids(n_segments: int) -> list[list[int]]:
+    """Segment k uses IDs 4k+1 .. 4k+4."""
+    return [
+        [SERVOS_PER_SEGMENT * k + i + 1 for i in range(SERVOS_PER_SEGMENT)]
+        for k in range(n_segments)
+    ]
+
+
+@dataclass(frozen=True)
+class ServoState:
+    """Ground truth about one servo (a snapshot)."""
+
+    servo_id: int
+    segment: int
+    slot: str
+    position_deg: float
+    setpoint_deg: float
+    goal_deg: float
+    torque_mode: TorqueMode
+    torque_nm: float
+    current_ma: float
+    temperature_c: float
+    voltage_v: float
+    flags: int
+    packets_received: int
+    replies_sent: int
+    replies_dropped: int
+
+
+#: Requests up to this size are remembered by their bytes (see SimRobot._frame).
+_CACHED_PACKET_BYTES = 32
+_DECODE_CACHE_SIZE = 4096
+_OFF = TorqueMode.OFF
+_SPECIAL_FLAGS = int(CommandFlag.WRITE_FLASH | CommandFlag.REBOOT | CommandFlag.FACTORY_RESET)
+
+
+class _ScalarBody:
+    """``sim.kinematics.Body``'s quasi-static step on plain floats (see the module docstring).
+
+    Extra to Body: ``unwalled`` segments (a broken link) are not stopped by the wall and never
+    press. Otherwise every formula is Body.advance's, in the same order.
+    """
+
+    def __init__(self, params: RobotParams, tail_x_mm: float = 0.0) -> None:
+        geometry = params.geometry
+        course = params.course
+        self.n = params.n_segments
+        self._course = course
+        self._link_mm = geometry.link_length_mm
+        self._lever_m = geometry.link_length_mm / 1000.0
+        self._r0_mm = geometry.axis_offset_mm
+        self._joint_mm = geometry.joint_length_mm
+        self.min_deg = geometry.min_angle_deg
+        self.max_deg = geometry.max_angle_deg
+        self._reach_at_max_mm = geometry.link_length_mm * math.sin(
+            math.radians(geometry.max_angle_deg) / 2.0
+        )
+        self._mu = course.grip_friction
+        self._drag_n = course.rolling_drag_n
+        self._uniform = (
+            [self.contact_angle_deg(course.wall_width_mm)] * self.n if course.is_uniform else None
+        )
+        self.tail_x_mm = float(tail_x_mm)
+        start = self.clip(0.0)
+        self.free_deg = [start] * self.n
+        self.angles_deg = [start] * self.n
+        contact = self.contact_angles_deg()
+        self.angles_deg = [self.clip(min(start, c)) for c in contact]
+        self._centres_mm = self._centres(self.angles_deg)
+
+    def clip(self, angle_deg: float) -> float:
+        return self.min_deg if angle_deg < self.min_deg else min(angle_deg, self.max_deg)
+
+    def contact_angle_deg(self, width_mm: float) -> float:
+        clearance = 0.5 * width_mm - self._r0_mm
+        if clearance >= self._reach_at_max_mm:
+            return math.inf
+        if clearance <= 0.0:
+            return 0.0
+        ratio = min(max(clearance / self._link_mm, 0.0), 1.0)
+        return 2.0 * math.degrees(math.asin(ratio))
+
+    def _centres(self, angles_deg: Sequence[float]) -> list[float]:
+        half = math.pi / 360.0
+        two_l = 2.0 * self._link_mm
+        joint = self._joint_mm
+        prefix = 0.0
+        centres = []
+        for angle in angles_deg:
+            length = two_l * math.cos(angle * half)
+            centres.append(prefix + 0.5 * length)
+            prefix = prefix + (length + joint)
+        return centres
+
+    def contact_angles_deg(self) -> list[float]:
+        """Contact angle of each segment at its present world x."""
+        if self._uniform is not None:
+            return self._uniform
+        tail = self.tail_x_mm
+        width_at = self._course.wall_width_at_mm
+        return [self.contact_angle_deg(width_at(tail + c)) for c in self._centres(self.angles_deg)]
+
+    def advance(
+        self,
+        free_deg: Sequence[float],
+        limp: Sequence[bool],
+        unwalled: Sequence[bool],
+        pressing_torques_nm: Sequence[float],
+        contact_deg: Sequence[float],
+    ) -> float:
+        """One sub-step to ``free_deg`` (contacts from the start of it); returns dtail in mm."""
+        n = self.n
+        clip = self.clip
+        free = [self.free_deg[j] if limp[j] else clip(free_deg[j]) for j in range(n)]
+        walls = [math.inf if unwalled[j] else contact_deg[j] for j in range(n)]
+        new_angles = [clip(min(free[j], walls[j])) for j in range(n)]
+        self.free_deg = free
+        if new_angles == self.angles_deg:
+            return 0.0
+        centres = self._centres(new_angles)
+        old = self._centres_mm
+        moves = [centres[j] - old[j] for j in range(n)]
+        half = math.pi / 360.0
+        weights = []
+        for j in range(n):
+            wall = walls[j]
+            if free[j] > wall and not limp[j]:
+                force = (
+                    max(pressing_torques_nm[j], 0.0) / (self._lever_m * math.cos(wall * half))
+                    if math.isfinite(wall)
+                    else 0.0
+                )
+                weights.append(self._mu * force)
+            else:
+                weights.append(self._drag_n)
+        dtail = -_scalar_weighted_median(moves, weights)
+        self.tail_x_mm += dtail
+        self.angles_deg = new_angles
+        self._centres_mm = centres
+        return dtail
+
+
+def _scalar_weighted_median(values: Sequence[float], weights: Sequence[float]) -> float:
+    """``sim.kinematics.weighted_median``'s tie rule for one short list of floats."""
+    order = sorted(range(len(values)), key=values.__getitem__)
+    total = 0.0
+    cumulative = []
+    for i in order:
+        total += weights[i]
+        cumulative.append(total)
+    if total <= 0.0:
+        cumulative = [float(k + 1) for k in range(len(order))]
+        total = float(len(order))
+    half = 0.5 * total
+    eps = 1e-9 * total
+    last = len(order) - 1
+    lower = next((k for k, c in enumerate(cumulative) if c >= half - eps), last)
+    upper = next((k for k, c in enumerate(cumulative) if c > half + eps), last)
+    return 0.5 * (values[order[lower]] + values[order[upper]])
+
+
+class SimRobot:
+    """n segments x 4 simulated servos on one RS485 line, with the body in its channel.
+
+    ``servo_ids[k]`` are segment k's servos in slot order (near A, near C, far A, far C); the
+    default is 4k+1..4k+4. ``tick_s`` is the physics step; ``wire_time`` makes replies arrive
+    after their modelled wire time (``pending_reply_time``) at ``baud``; ``echo`` returns the
+    host's own bytes first, like a one-wire adapter. ``seed`` seeds every random fault effect.
+    ``calibration`` maps segment angles to the servos of every segment (default: the sim's own,
+    :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation.
+
+    Thread-safe: ``handle``, ``process``, ``poll``, ``advance_to``, ``inject``, ``clear`` and the
+    snapshots take the robot's lock, so a transport thread and a test can share one robot.
+    """
+
+    def __init__(
+        self,
+        params: RobotParams | None = None,
+        *,
+        servo_ids: list[list[int]] | None = None,
+        clock: Clock | None = None,
+        seed: int = 0,
+        tick_s: float = 0.005,
+        wire_time: bool = False,
+        baud: int = 115200,
+        echo: bool = False,
+        calibration: Sequence[JointCalibration] = DEFAULT_CALIBRATION,
+        assumptions: SimAssumptions | None = None,
+    ) -> None:
+        self.params = params if params is not None else RobotParams()
+        n = self.params.n_segments
+        ids = servo_ids if servo_ids is not None else default_servo_ids(n)
+        self._check_ids(ids, n)
+        if not (tick_s > 0.0 and math.isfinite(tick_s)):
+            raise ValueError(f"tick_s must be finite and > 0, got {tick_s}")
+        if baud <= 0:
+            raise ValueError(f"baud must be > 0, got {baud}")
+        if len(calibration) != SERVOS_PER_SEGMENT:
+            raise ValueError(
+                f"calibration needs {SERVOS_PER_SEGMENT} joints, got {len(calibration)}"
+            )
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.seed = seed
+        self.tick_s = float(tick_s)
+        self.wire_time = bool(wire_time)
+        self.baud = int(baud)
+        self.echo = bool(echo)
+        self.calibration = tuple(calibration)
+        self.assumptions = assumptions if assumptions is not None else SimAssumptions()
+        self._lock = threading.Lock()
+        self._noise_rng = random.Random(f"{seed}:noise")
+        self._reply_rng = random.Random(f"{seed}:replies")
+        self._line_rng = random.Random(f"{seed}:line")
+        spec = self.params.servo
+        self._body = _ScalarBody(self.params)
+        self._segments = tuple(
+            tuple(range(k * SERVOS_PER_SEGMENT, (k + 1) * SERVOS_PER_SEGMENT)) for k in range(n)
+        )
+        self._signs = tuple(c.sign for c in self.calibration) * n
+        self._offsets = tuple(c.offset_deg for c in self.calibration) * n
+        self.servos: tuple[SimServo, ...] = tuple(
+            SimServo(
+                sid,
+                spec,
+                assumptions=self.assumptions,
+                position_deg=self._servo_position(
+                    SERVOS_PER_SEGMENT * k + slot, self._body.angles_deg[k]
+                ),
+                rng=self._noise_rng,
+            )
+            for k, segment in enumerate(ids)
+            for slot, sid in enumerate(segment)
+        )
+        self._by_id: dict[int, list[SimServo]] = {}
+        self._index_ids()
+        self._framer = Framer("command")
+        self._decoded: dict[bytes, CommandPacket] = {}
+        self._byte_s = BITS_PER_BYTE / self.baud
+        self._t0 = self.clock.now()
+        self._ticks = 0
+        self._next_tick_at = self._t0  # clock time from which advance_to has work to do
+        self._at_rest = False
+        self._supply_v = (
+            spec.supply_voltage_v
+            - self.assumptions.supply_resistance_ohm
+            * 0.001
+            * sum(s.current_ma for s in self.servos)
+        )
+        for servo in self.servos:
+            servo.voltage_v = self._supply_v
+        self._pending: list[tuple[Fault, tuple[int, ...]]] = []
+        self._active: list[tuple[Fault, tuple[int, ...]]] = []
+        self._line_corrupt_p = 0.0
+        self._line_drop_p = 0.0
+        self._held: list[tuple[float, int, bytes]] = []
+        self._held_seq = 0
+        self.frame_errors = 0
+
+    @staticmethod
+    def _check_ids(ids: list[list[int]], n: int) -> None:
+        if len(ids) != n:
+            raise ValueError(f"servo_ids has {len(ids)} segments, the robot has {n}")
+        seen: set[int] = set()
+        for k, segment in enumerate(ids):
+            if len(segment) != SERVOS_PER_SEGMENT:
+                raise ValueError(
+                    f"servo_ids[{k}] has {len(segment)} IDs, a segment has {SERVOS_PER_SEGMENT}"
+                )
+            for sid in segment:
+                if not MIN_SERVO_ID <= sid <= MAX_SERVO_ID:
+                    raise ValueError(
+                        f"servo_ids[{k}]: ID {sid} is outside {MIN_SERVO_ID}..{MAX_SERVO_ID}"
+                    )
+                if sid in seen:
+                    raise ValueError(f"servo_ids[{k}]: ID {sid} is used twice")
+                seen.add(sid)
+
+    def _index_ids(self) -> None:
+        self._by_id = {}
+        for servo in self.servos:
+            self._by_id.setdefault(servo.servo_id, []).append(servo)
+
+    def _servo_position(self, index: int, segment_angle_deg: float) -> float:
+        return self._signs[index] * segment_angle_deg * 0.5 + self._offsets[index]
+
+    # ----------------------------------------------------------------------------------------
+    # Ground truth (read only)
+
+    @property
+    def n_segments(self) -> int:
+        return self.params.n_segments
+
+    @property
+    def elapsed_s(self) -> float:
+        """Simulated time integrated so far (whole ticks since the robot was made)."""
+        return self._ticks * self.tick_s
+
+    @property
+    def true_position_mm(self) -> float:
+        """World x of the tail end."""
+        return self._body.tail_x_mm
+
+    @property
+    def segment_angles_deg(self) -> tuple[float, ...]:
+        """Actual exterior angle of each segment (tail first)."""
+        return tuple(self._body.angles_deg)
+
+    @property
+    def free_angles_deg(self) -> tuple[float, ...]:
+        """Angle each segment's servos command (what it would be without walls)."""
+        return tuple(self._body.free_deg)
+
+    @property
+    def servo_ids(self) -> list[list[int]]:
+        """Present IDs per segment (a servo's ID can be rewritten through the protocol)."""
+        return [[self.servos[i].servo_id for i in seg] for seg in self._segments]
+
+    def servo(self, servo_id: int) -> SimServo:
+        """The simulated servo answering to ``servo_id`` (for inspection)."""
+        found = self._by_id.get(servo_id)
+        if not found:
+            raise KeyError(f"no servo with ID {servo_id}")
+        return found[0]
+
+    def servo_states(self) -> list[ServoState]:
+        """A snapshot of every servo, segment by segment."""
+        with self._lock:
+            return [
+                ServoState(
+                    servo_id=s.servo_id,
+                    segment=i // SERVOS_PER_SEGMENT,
+                    slot=SERVO_SLOTS[i % SERVOS_PER_SEGMENT],
+                    position_deg=s.position_deg,
+                    setpoint_deg=s.setpoint_deg,
+                    goal_deg=s.goal_deg,
+                    torque_mode=s.torque_mode,
+                    torque_nm=s.torque_nm,
+                    current_ma=s.current_ma,
+                    temperature_c=s.temperature_c,
+                    voltage_v=s.voltage_v,
+                    flags=s.status_flags(),
+                    packets_received=s.packets_received,
+                    replies_sent=s.replies_sent,
+                    replies_dropped=s.replies_dropped,
+                )
+                for i, s in enumerate(self.servos)
+            ]
+
+    # ----------------------------------------------------------------------------------------
+    # Faults
+
+    def inject(self, fault: Fault) -> None:
+        """Add a fault: now, or when the simulated time reaches ``fault.at_s``."""
+        with self._lock:
+            try:
+                check_targets([fault], self.n_segments, self._by_id.keys(), path="fault")
+            except ConfigError as exc:
+                raise ValueError(str(exc).removeprefix("fault[0].")) from None
+            targets: tuple[int, ...] = ()
+            if fault.servo is not None:
+                wanted = self._by_id[fault.servo]
+                targets = tuple(i for i, s in enumerate(self.servos) if s in wanted)
+            elif fault.segment is not None:
+                targets = self._segments[fault.segment]
+            entry = (fault, targets)
+            if fault.at_s is None or fault.at_s <= self._now_elapsed():
+                self._active.append(entry)
+                self._apply_faults()
+            else:
+                self._pending.append(entry)
+                self._pending.sort(key=lambda e: e[0].at_s or 0.0)
+
+    def clear(
+        self, *, servo_id: int | None = None, segment: int | None = None, line: bool = False
+    ) -> int:
+        """Remove faults; returns how many. No argument: all of them (line faults too).
+
+        ``servo_id``: every fault affecting that servo (its own and its segment's);
+        ``segment``: that segment's and its servos'; ``line``: the line faults.
+        """
+        if servo_id is not None and segment is not None:
+            raise ValueError("clear() takes servo_id or segment, not both")
+        with self._lock:
+            members: set[int] | None = None  # None: every servo fault
+            if servo_id is not None:
+                members = {i for i, s in enumerate(self.servos) if s.servo_id == servo_id}
+                if not members:
+                    raise ValueError(f"no servo with ID {servo_id}")
+            elif segment is not None:
+                if not 0 <= segment < self.n_segments:
+                    raise ValueError(f"no segment {segment} (segments 0..{self.n_segments - 1})")
+                members = set(self._segments[segment])
+            everything = members is None and not line
+
+            def doomed(entry: tuple[Fault, tuple[int, ...]]) -> bool:
+                fault, targets = entry
+                if everything or (line and fault.is_line):
+                    return True
+                return members is not None and not members.isdisjoint(targets)
+
+            before = len(self._active) + len(self._pending)
+            self._active = [e for e in self._active if not doomed(e)]
+            self._pending = [e for e in self._pending if not doomed(e)]
+            self._apply_faults()
+            return before - len(self._active) - len(self._pending)
+
+    def active_faults(self) -> list[Fault]:
+        """Faults in effect now."""
+        with self._lock:
+            return [f for f, _ in self._active]
+
+    def pending_faults(self) -> list[Fault]:
+        """Faults that will start later."""
+        with self._lock:
+            return [f for f, _ in self._pending]
+
+    def _now_elapsed(self) -> float:
+        return self.clock.now() - self._t0
+
+    def _activate_due(self, elapsed_s: float) -> None:
+        if not self._pending or (self._pending[0][0].at_s or 0.0) > elapsed_s + 1e-12:
+            return
+        while self._pending and (self._pending[0][0].at_s or 0.0) <= elapsed_s + 1e-12:
+            self._active.append(self._pending.pop(0))
+        self._apply_faults()
+
+    def _apply_faults(self) -> None:
+        for servo in self.servos:
+            servo.dead = servo.stuck = servo.broken_link = False
+            servo.weak_factor = 1.0
+            servo.noise_sigma_ma = servo.extra_heat_w = 0.0
+            servo.reply_drop_fraction = servo.reply_delay_s = 0.0
+        keep_corrupt = keep_drop = 1.0
+        for fault, targets in self._active:
+            kind = fault.kind
+            if kind is FaultKind.LINE_CORRUPT:
+                keep_corrupt *= 1.0 - fault.probability
+            elif kind is FaultKind.LINE_DROP:
+                keep_drop *= 1.0 - fault.probability
+            for i in targets:
+                servo = self.servos[i]
+                if kind is FaultKind.DEAD:
+                    servo.dead = True
+                elif kind is FaultKind.STUCK:
+                    servo.stuck = True
+                elif kind is FaultKind.BROKEN_LINK:
+                    servo.broken_link = True
+                elif kind is FaultKind.WEAK:
+                    servo.weak_factor *= fault.factor
+                elif kind is FaultKind.NOISY_CURRENT:
+                    servo.noise_sigma_ma = math.hypot(servo.noise_sigma_ma, fault.sigma_ma)
+                elif kind is FaultKind.INTERMITTENT:
+                    kept = 1.0 - servo.reply_drop_fraction
+                    servo.reply_drop_fraction = 1.0 - kept * (1.0 - fault.fraction)
+                elif kind is FaultKind.SLOW:
+                    servo.reply_delay_s += fault.delay_s
+                elif kind is FaultKind.OVERHEATING:
+                    servo.extra_heat_w += fault.heat_w
+        self._line_corrupt_p = 1.0 - keep_corrupt
+        self._line_drop_p = 1.0 - keep_drop
+        self._at_rest = False
+
+    # ----------------------------------------------------------------------------------------
+    # Physics
+
+    def advance_to(self, t_s: float) -> None:
+        """Integrate the physics up to clock time ``t_s`` (whole ticks; never backward)."""
+        with self._lock:
+            self._advance_to(t_s)
+
+    def _advance_to(self, t_s: float) -> None:
+        if t_s < self._next_tick_at and not self._pending:
+            return
+        elapsed = t_s - self._t0
+        target = math.floor(elapsed / self.tick_s + 1e-9)
+        tick = self.tick_s
+        while self._ticks < target:
+            stop = target
+            if self._pending:
+                at = self._pending[0][0].at_s or 0.0
+                stop = min(stop, max(self._ticks + 1, math.ceil(at / tick - 1e-9)))
+            if self._at_rest and stop - self._ticks > 1:
+                self._rest(stop - self._ticks)
+            else:
+                self._tick()
+            self._activate_due(self._ticks * tick)
+        self._activate_due(elapsed)
+        self._next_tick_at = self._t0 + (self._ticks + 1) * tick - 1e-9 * tick
+
+    def _rest(self, max_ticks: int) -> None:
+        """Nothing moves: only temperatures change, exactly; stop before a thermal cut-out."""
+        tick = self.tick_s
+        first_cutout = min(s.time_to_cutout_s() for s in self.servos)
+        n = max_ticks
+        if first_cutout < n * tick:
+            n = math.floor(first_cutout / tick)
+        if n < 1:
+            self._tick()
+            return
+        dt = n * tick
+        tripped = False
+        for servo in self.servos:
+            tripped = servo.heat(dt) or tripped
+        self._ticks += n
+        if tripped:
+            self._at_rest = False
+
+    def _tick(self) -> None:
+        dt = self.tick_s
+        servos = self.servos
+        previous = [s.setpoint_deg for s in servos]
+        moved_any = False
+        for s in servos:
+            moved = s.slew(dt)
+            s.moved = moved
+            moved_any = moved_any or moved
+        body = self._body
+        angles_before = body.angles_deg
+        free_before = list(body.free_deg)
+        supply_before = self._supply_v
+        plans = [self._plan_segment(members, previous) for members in self._segments]
+        change = max((abs(plan[1] - plan[0]) for plan in plans if plan is not None), default=0.0)
+        substeps = max(1, math.ceil(change / self.params.substep_deg - 1e-9))
+        moved_body = False
+        for k in range(1, substeps + 1):
+            frac = k / substeps
+            moved_body = self._body_step(plans, frac) != 0.0 or moved_body
+        tripped = self._settle_servos(dt)
+        self._ticks += 1
+        self._at_rest = (
+            not moved_any
+            and not moved_body
+            and not tripped
+            and body.angles_deg == angles_before
+            and body.free_deg == free_before
+            and self._supply_v == supply_before
+        )
+
+    def _plan_segment(
+        self, members: tuple[int, ...], previous: Sequence[float]
+    ) -> tuple[float, float, bool, list[tuple[float, float, float, float, float]]] | None:
+        """A segment's free angle at the start and end of this tick, and who pushes it.
+
+        Returns None for a limp segment (no servo drives it), else (phi at the start, phi at the
+        end, has a broken link, pushers) with a pusher (sign, offset, cap, setpoint at the start,
+        setpoint at the end) for each servo whose torque can press the segment on the wall.
+        """
+        servos = self.servos
+        signs = self._signs
+        offsets = self._offsets
+        start = end = 0.0
+        count = 0
+        broken = False
+        pushers: list[tuple[float, float, float, float, float]] = []
+        for i in members:
+            s = servos[i]
+            if s.broken_link:
+                broken = True
+                continue
+            if s.dead or s.torque_mode is _OFF:
+                continue
+            sign = signs[i]
+            offset = offsets[i]
+            count += 1
+            if s.stuck:
+                implied = 2.0 * sign * (s.position_deg - offset)
+                start += implied
+                end += implied
+                continue
+            before = previous[i]
+            after = s.setpoint_deg
+            start += 2.0 * sign * (before - offset)
+            end += 2.0 * sign * (after - offset)
+            pushers.append((sign, offset, s.torque_cap_nm(), before, after))
+        if count == 0:
+            return None
+        return start / count, end / count, broken, pushers
+
+    def _body_step(
+        self,
+        plans: Sequence[
+            tuple[float, float, bool, list[tuple[float, float, float, float, float]]] | None
+        ],
+        frac: float,
+    ) -> float:
+        """One quasi-static sub-step, ``frac`` of the way through this tick."""
+        body = self._body
+        clip = body.clip
+        stiffness = self.params.servo.stiffness_nm_per_deg
+        contact = body.contact_angles_deg()
+        free: list[float] = []
+        limp: list[bool] = []
+        unwalled: list[bool] = []
+        torques: list[float] = []
+        for j, plan in enumerate(plans):
+            if plan is None:
+                # Limp: nothing drives it, so it rests where it is (free = actual), unpressed.
+                body.free_deg[j] = body.angles_deg[j]
+                free.append(body.angles_deg[j])
+                limp.append(True)
+                unwalled.append(any(self.servos[i].broken_link for i in self._segments[j]))
+                torques.append(0.0)
+                continue
+            phi_start, phi_end, broken, pushers = plan
+            phi = clip(phi_end if frac >= 1.0 else phi_start + (phi_end - phi_start) * frac)
+            free.append(phi)
+            limp.append(False)
+            unwalled.append(broken)
+            torque = 0.0
+            wall = contact[j]
+            if not broken and phi > wall:
+                actual = clip(wall)
+                for sign, offset, cap, before, after in pushers:
+                    setpoint = after if frac >= 1.0 else before + (after - before) * frac
+                    tau = stiffness * (setpoint - (sign * actual * 0.5 + offset))
+                    tau = cap if tau > cap else -cap if tau < -cap else tau
+                    torque += sign * tau
+            torques.append(torque)
+        return body.advance(free, limp, unwalled, torques, contact)
+
+    def _settle_servos(self, dt: float) -> bool:
+        """Put every shaft where the mechanism lets it; True if a thermal cut-out tripped."""
+        angles = self._body.angles_deg
+        signs = self._signs
+        offsets = self._offsets
+        supply = self._supply_v
+        total_ma = 0.0
+        tripped = False
+        for i, s in enumerate(self.servos):
+            if s.stuck:
+                position = s.position_deg
+            elif s.broken_link:
+                # Disconnected from the mechanism: turns freely where it is driven, else stays.
+                driven = s.torque_mode != TorqueMode.OFF and not s.dead
+                position = s.setpoint_deg if driven else s.position_deg
+            else:
+                position = signs[i] * angles[i // SERVOS_PER_SEGMENT] * 0.5 + offsets[i]
+            tripped = s.settle(position, dt, supply) or tripped
+            total_ma += s.current_ma
+        self._supply_v = (
+            self.params.servo.supply_voltage_v
+            - self.assumptions.supply_resistance_ohm * total_ma * 0.001
+        )
+        return tripped
+
+    # ----------------------------------------------------------------------------------------
+    # The wire
+
+    def pending_reply_time(
+        self, reply_bytes: int, request_bytes: int, return_delay_code: int = 0
+    ) -> float:
+        """Seconds the line takes for a request and its reply (plus the return delay)."""
+        wire = (request_bytes + reply_bytes) * self._byte_s
+        return wire + return_delay_s(return_delay_code) if reply_bytes else wire
+
+    def process(self, data: bytes) -> list[tuple[float, bytes]]:
+        """Act on the host's bytes now; the line's answer as (delay after the write, bytes).
+
+        The delay is the modelled wire time (with ``wire_time``: the whole write goes out first,
+        then each reply after its return delay, back to back) plus any slow-reply fault.
+        """
+        with self._lock:
+            return self._process(bytes(data))
+
+    def _process(self, data: bytes) -> list[tuple[float, bytes]]:
+        now = self.clock.now()
+        self._advance_to(now)
+        elapsed = now - self._t0
+        out: list[tuple[float, bytes]] = []
+        line_s = len(data) * self._byte_s if self.wire_time else 0.0
+        if self.echo and data:
+            out.append((line_s, data))
+        by_id = self._by_id
+        for item in self._frame(data):
+            if isinstance(item, FrameError):
+                self.frame_errors += 1
+                if item.kind != "junk" and len(item.data) >= 3:
+                    for servo in by_id.get(item.data[2], ()):
+                        servo.note_bad_packet()
+                continue
+            if isinstance(item, LongPacket):
+                address = item.address
+                for servo_id, payload in item.records:
+                    for servo in by_id.get(servo_id, ()):
+                        if servo.memory[address : address + len(payload)] != payload:
+                            self._at_rest = False  # rewriting the same goals changes nothing
+                        servo.handle_record(address, payload, elapsed)
+                continue
+            if not isinstance(item, CommandPacket):
+                continue
+            targets = self.servos if item.servo_id == BROADCAST_ID else by_id.get(item.servo_id, ())
+            if item.flags & _SPECIAL_FLAGS or (
+                item.count
+                and item.data
+                and any(
+                    s.memory[item.address : item.address + len(item.data)] != item.data
+                    for s in targets
+                )
+            ):
+                self._at_rest = False
+            for servo in targets:
+                old_id = servo.servo_id
+                reply = servo.handle(item, elapsed)
+                if servo.servo_id != old_id:
+                    self._index_ids()
+                if not reply:
+                    continue
+                if servo.reply_drop_fraction and (
+                    self._reply_rng.random() < servo.reply_drop_fraction
+                ):
+                    servo.replies_dropped += 1
+                    continue
+                servo.replies_sent += 1
+                if self.wire_time:
+                    line_s += return_delay_s(servo.return_delay_code) + len(reply) * self._byte_s
+                    delay = line_s + servo.reply_delay_s
+                else:
+                    delay = servo.reply_delay_s
+                if self._line_corrupt_p or self._line_drop_p:
+                    reply = self._line_faults(reply)
+                if reply:
+                    out.append((delay, reply))
+        return out
+
+    def _frame(
+        self, data: bytes
+    ) -> Sequence[CommandPacket | LongPacket | ReplyPacket | FrameError]:
+        """The framer's packets in ``data``, remembering requests that come again and again.
+
+        A control loop sends the same read requests every cycle. When the framer holds nothing
+        and ``data`` is exactly one short packet, the framer's answer depends on ``data`` alone,
+        so it is cached by the bytes.
+        """
+        framer = self._framer
+        if not framer.pending:
+            cached = self._decoded.get(data)
+            if cached is not None:
+                return (cached,)
+        items = framer.feed(data)
+        if (
+            len(items) == 1
+            and not framer.pending
+            and isinstance(items[0], CommandPacket)
+            and len(data) <= _CACHED_PACKET_BYTES
+        ):
+            if len(self._decoded) >= _DECODE_CACHE_SIZE:
+                self._decoded.clear()
+            self._decoded[data] = items[0]
+        return items
+
+    def _line_faults(self, data: bytes) -> bytes:
+        rng = self._line_rng
+        corrupt = self._line_corrupt_p
+        drop = self._line_drop_p
+        out = bytearray()
+        for byte in data:
+            if drop and rng.random() < drop:
+                continue
+            if corrupt and rng.random() < corrupt:
+                out.append((byte + rng.randrange(1, 256)) & 0xFF)
+            else:
+                out.append(byte)
+        return bytes(out)
+
+    def handle(self, data: bytes) -> bytes:
+        """Host bytes in; the bytes the line carries back by now (clock time) out, in order.
+
+        Replies delayed by wire time or a slow fault are held and come out of a later
+        ``handle`` or ``poll`` once the clock has reached them.
+        """
+        with self._lock:
+            deliveries = self._process(bytes(data))
+            if not self._held and all(delay <= 0.0 for delay, _ in deliveries):
+                return b"".join(chunk for _, chunk in deliveries)
+            now = self.clock.now()
+            for delay, chunk in deliveries:
+                self._held_seq += 1
+                heapq.heappush(self._held, (now + max(delay, 0.0), self._held_seq, chunk))
+            return self._release(now)
+
+    def poll(self) -> bytes:
+        """Held-back bytes whose time has come."""
+        with self._lock:
+            return self._release(self.clock.now())
+
+    def next_delivery_s(self) -> float | None:
+        """Clock time at which the next held-back bytes come out, or None."""
+        with self._lock:
+            return self._held[0][0] if self._held else None
+
+    def _release(self, now: float) -> bytes:
+        out = []
+        held = self._held
+        while held and held[0][0] <= now:
+            out.append(heapq.heappop(held)[2])
+        return b"".join(out)

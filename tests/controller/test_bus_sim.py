@@ -1,0 +1,265 @@
+"""The bus against the simulated robot: the same bytes a real line carries.
+
+In-process through the ``sim://`` pyserial handler (the simulator on a shared manual clock, so
+the physics is deterministic), and end to end through a real tty with ``wormsim --pty`` in its
+own process.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import pytest
+
+from controller import protocol as p
+from controller.bus import Bus, BusConfig, ReadPlan
+from controller.transport import SerialTransport
+from sim.clock import ManualClock
+from sim.faults import Fault, FaultKind
+from sim.protocol_sim import register_robot, unregister
+from sim.robot import SimRobot
+
+ALL_IDS = tuple(range(1, 25))
+SIGNS = (1.0, -1.0, -1.0, 1.0)
+_names = itertools.count()
+
+
+@pytest.fixture
+def sim_robot() -> Iterator[tuple[SimRobot, ManualClock, str]]:
+    clock = ManualClock()
+    robot = SimRobot(clock=clock, seed=1)
+    name = f"bus-test-{os.getpid()}-{next(_names)}"
+    register_robot(name, robot)
+    yield robot, clock, f"sim://{name}"
+    unregister(name)
+
+
+def goals_for(angles_deg: list[float]) -> dict[int, float]:
+    return {
+        4 * seg + k + 1: sign * theta / 2.0
+        for seg, theta in enumerate(angles_deg)
+        for k, sign in enumerate(SIGNS)
+    }
+
+
+async def torque_on(bus: Bus) -> None:
+    await bus.write_register(ALL_IDS, "torque_enable", p.TorqueMode.ON)
+
+
+def test_all_24_servos_read_back_their_goal(sim_robot):
+    robot, clock, url = sim_robot
+    angles = [0.0, 20.0, 40.0, 60.0, 30.0, 50.0]  # all below wall contact (73.7 deg)
+
+    async def go():
+        bus = Bus(SerialTransport.open(url))
+        await torque_on(bus)
+        await bus.write_goals(goals_for(angles))
+        clock.advance(1.0)
+        result = await bus.cycle(ReadPlan(ALL_IDS))
+        bus.close()
+        return bus, result
+
+    bus, result = asyncio.run(go())
+    assert result.failed == ()
+    for servo_id, goal in goals_for(angles).items():
+        reading = result.readings[servo_id]
+        assert reading is not None
+        assert reading["present_position"] == pytest.approx(goal, abs=0.5), servo_id
+    assert bus.counters.timeouts == 0
+    assert bus.counters.checksum_errors == 0
+    assert robot.segment_angles_deg == pytest.approx(angles, abs=0.5)
+
+
+def test_fields_plan_reads_position_and_current_only(sim_robot):
+    _robot, clock, url = sim_robot
+
+    async def go():
+        bus = Bus(SerialTransport.open(url))
+        await torque_on(bus)
+        await bus.write_goals(goals_for([40.0] * 6))
+        clock.advance(1.0)
+        plan = ReadPlan(ALL_IDS, fields=("present_position", "present_current"))
+        result = await bus.cycle(plan)
+        bus.close()
+        return bus, result
+
+    bus, result = asyncio.run(go())
+    reading = result.readings[1]
+    assert reading is not None
+    assert set(reading) == {"present_position", "present_time", "present_speed", "present_current"}
+    assert reading["present_position"] == pytest.approx(20.0, abs=0.5)
+    assert bus.servo_counters(1).rx_bytes == 16
+
+
+def test_dead_servo_times_out_alone_and_the_others_are_read(sim_robot):
+    robot, clock, url = sim_robot
+    robot.inject(Fault(FaultKind.DEAD, servo=7))
+
+    async def go():
+        bus = Bus(SerialTransport.open(url), BusConfig(retries=1, timeout_margin_s=0.001))
+        await torque_on(bus)
+        results = []
+        for _ in range(3):
+            clock.advance(0.02)
+            results.append(await bus.cycle(ReadPlan(ALL_IDS)))
+        bus.close()
+        return bus, results
+
+    bus, results = asyncio.run(go())
+    for result in results:
+        assert result.failed == (7,)
+        assert all(result.readings[i] is not None for i in ALL_IDS if i != 7)
+    assert bus.servo_counters(7).timeouts == 6  # 3 cycles x (1 try + 1 retry)
+    assert bus.servo_counters(7).failures == 3
+    assert all(bus.servo_counters(i).timeouts == 0 for i in ALL_IDS if i != 7)
+    assert bus.counters.timeouts == 6
+
+
+def test_corrupted_line_never_yields_a_wrong_value(sim_robot):
+    robot, clock, url = sim_robot
+    robot.inject(Fault(FaultKind.LINE_CORRUPT, value=0.01))
+    fields = ("present_position", "present_current", "present_temperature", "present_voltage")
+
+    async def go():
+        bus = Bus(SerialTransport.open(url), BusConfig(retries=3, timeout_margin_s=0.001))
+        await torque_on(bus)
+        await bus.write_goals(goals_for([20.0, 40.0, 60.0, 100.0, 0.0, 80.0]))
+        accepted = wrong = 0
+        for _ in range(25):
+            clock.advance(0.05)
+            result = await bus.cycle(ReadPlan(ALL_IDS))
+            for servo_id, reading in result.readings.items():
+                if reading is None:
+                    continue
+                accepted += 1
+                truth = robot.servo(servo_id)
+                for name in fields:
+                    if reading[name] != pytest.approx(truth.register(name), abs=1e-9):
+                        wrong += 1
+        bus.close()
+        return bus, accepted, wrong
+
+    bus, accepted, wrong = asyncio.run(go())
+    assert wrong == 0
+    assert accepted >= 0.95 * 25 * 24
+    # 26-byte replies at 1 % per byte: about a quarter of them arrive corrupted.
+    assert bus.counters.checksum_errors > 50
+    assert bus.counters.retries >= bus.counters.checksum_errors * 0.9
+
+
+def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out():
+    """A 1 ms ticker never sees a gap over 5 ms while the bus runs cycles back to back."""
+    name = f"ticker-{os.getpid()}"
+    url = f"sim://{name}?segments=6&wire_time=1"
+
+    async def go():
+        bus = Bus(SerialTransport.open(url))
+        loop = asyncio.get_running_loop()
+        ticks: list[float] = []
+        done = asyncio.Event()
+
+        async def ticker():
+            while not done.is_set():
+                ticks.append(loop.time())
+                await asyncio.sleep(0.001)
+
+        task = asyncio.create_task(ticker())
+        await asyncio.sleep(0.01)
+        await torque_on(bus)
+        plan = ReadPlan(ALL_IDS)
+        cycles = 0
+        started = loop.time()
+        while loop.time() - started < 1.0:
+            await bus.cycle(plan, goals_for([40.0 * (cycles % 2)] * 6))
+            cycles += 1
+        done.set()
+        await task
+        bus.close()
+        return ticks, cycles, bus
+
+    try:
+        ticks, cycles, bus = asyncio.run(go())
+    finally:
+        unregister(name)
+    gaps_ms = [1000 * (b - a) for a, b in itertools.pairwise(ticks)]
+    assert cycles >= 5
+    assert bus.counters.replies >= 5 * 24
+    assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms over {len(ticks)} ticks"
+
+
+def test_event_loop_keeps_ticking_without_wire_time():
+    """The worst case: the simulator answers at once, so only the bus's own yields help."""
+    name = f"ticker-fast-{os.getpid()}"
+    url = f"sim://{name}?segments=6"
+
+    async def go():
+        bus = Bus(SerialTransport.open(url))
+        loop = asyncio.get_running_loop()
+        ticks: list[float] = []
+        done = asyncio.Event()
+
+        async def ticker():
+            while not done.is_set():
+                ticks.append(loop.time())
+                await asyncio.sleep(0.001)
+
+        task = asyncio.create_task(ticker())
+        await asyncio.sleep(0.01)
+        await torque_on(bus)
+        plan = ReadPlan(ALL_IDS)
+        started = loop.time()
+        while loop.time() - started < 0.5:
+            await bus.cycle(plan, goals_for([40.0] * 6))
+        done.set()
+        await task
+        bus.close()
+        return ticks
+
+    try:
+        ticks = asyncio.run(go())
+    finally:
+        unregister(name)
+    gaps_ms = [1000 * (b - a) for a, b in itertools.pairwise(ticks)]
+    assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms"
+
+
+@pytest.mark.timeout(30)
+def test_bus_through_a_real_tty_to_wormsim_in_its_own_process():
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "--pty", "--segments", "6"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/pts/"), path
+
+        async def go():
+            transport = SerialTransport.open(path)
+            assert transport.uses_fd
+            bus = Bus(transport, BusConfig(timeout_margin_s=0.02))
+            await torque_on(bus)
+            await bus.write_goals(goals_for([40.0] * 6))
+            await asyncio.sleep(0.5)
+            result = await bus.cycle(ReadPlan(ALL_IDS))
+            bus.close()
+            return bus, result
+
+        bus, result = asyncio.run(go())
+        assert result.failed == ()
+        for servo_id, goal in goals_for([40.0] * 6).items():
+            reading = result.readings[servo_id]
+            assert reading is not None
+            assert reading["present_position"] == pytest.approx(goal, abs=0.5)
+        assert bus.counters.checksum_errors == 0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert proc.returncode == 0
