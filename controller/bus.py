@@ -235,6 +235,24 @@ class Bus:
             raise ProtocolError("send() is for packets without a reply; use transact()")
         async with self._lock:
             await self._write(packet, servo_id)
+            if self.config.echo:
+                await self._consume_echo(packet, servo_id)
+
+    async def _consume_echo(self, packet: bytes, servo_id: int | None) -> None:
+        # An echoing adapter returns the packet while it goes out; take it off the line now so
+        # that it cannot be mistaken for (or collide with) the next transaction's bytes.
+        loop = asyncio.get_running_loop()
+        deadline = self._line_free_at + self.config.timeout_margin_s
+        got = bytearray()
+        while len(got) < len(packet):
+            chunk = await self.transport.read(len(packet) - len(got), deadline)
+            if not chunk:
+                break
+            got += chunk
+        self._count(servo_id, "rx_bytes", len(got))
+        if bytes(got) != packet:
+            self._count(servo_id, "echo_errors")
+        self._line_free_at = max(self._line_free_at, loop.time())
 
     async def write_goals(
         self, angles_deg: Mapping[int, float], goal_time_s: float | None = None

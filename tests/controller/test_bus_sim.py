@@ -152,10 +152,15 @@ def test_corrupted_line_never_yields_a_wrong_value(sim_robot):
     assert bus.counters.retries >= bus.counters.checksum_errors * 0.9
 
 
-def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out():
-    """A 1 ms ticker never sees a gap over 5 ms while the bus runs cycles back to back."""
-    name = f"ticker-{os.getpid()}"
-    url = f"sim://{name}?segments=6&wire_time=1"
+@pytest.mark.parametrize("wire_time", [1, 0], ids=["wire-time", "instant-replies"])
+def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
+    """A 1 ms ticker never sees a gap over 5 ms while the bus runs cycles back to back.
+
+    With wire time the reads wait on the port's descriptor as on a real line; with instant
+    replies the simulator answers at once, the worst case for starving the loop.
+    """
+    name = f"ticker-{os.getpid()}-{wire_time}"
+    url = f"sim://{name}?segments=6&wire_time={wire_time}"
 
     async def go():
         bus = Bus(SerialTransport.open(url))
@@ -192,40 +197,26 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out():
     assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms over {len(ticks)} ticks"
 
 
-def test_event_loop_keeps_ticking_without_wire_time():
-    """The worst case: the simulator answers at once, so only the bus's own yields help."""
-    name = f"ticker-fast-{os.getpid()}"
-    url = f"sim://{name}?segments=6"
+def test_echoing_adapter_through_the_simulator():
+    name = f"echo-{os.getpid()}"
 
     async def go():
-        bus = Bus(SerialTransport.open(url))
-        loop = asyncio.get_running_loop()
-        ticks: list[float] = []
-        done = asyncio.Event()
-
-        async def ticker():
-            while not done.is_set():
-                ticks.append(loop.time())
-                await asyncio.sleep(0.001)
-
-        task = asyncio.create_task(ticker())
-        await asyncio.sleep(0.01)
-        await torque_on(bus)
-        plan = ReadPlan(ALL_IDS)
-        started = loop.time()
-        while loop.time() - started < 0.5:
-            await bus.cycle(plan, goals_for([40.0] * 6))
-        done.set()
-        await task
+        bus = Bus(SerialTransport.open(f"sim://{name}?segments=2&echo=1"), BusConfig(echo=True))
+        await bus.write_register(tuple(range(1, 9)), "torque_enable", p.TorqueMode.ON)
+        result = await bus.cycle(ReadPlan(tuple(range(1, 9))))
         bus.close()
-        return ticks
+        return bus, result
 
     try:
-        ticks = asyncio.run(go())
+        bus, result = asyncio.run(go())
     finally:
         unregister(name)
-    gaps_ms = [1000 * (b - a) for a, b in itertools.pairwise(ticks)]
-    assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms"
+    assert result.failed == ()
+    assert bus.counters.echo_errors == 0
+    # Every byte came back through the bus: the long packet's echo and each read's echo + reply.
+    torque_packet = 7 + 8 * 2 + 1
+    assert bus.counters.rx_bytes == torque_packet + 8 * (8 + 26)
+    assert bus.counters.junk_bytes == 0
 
 
 @pytest.mark.timeout(30)
