@@ -49,21 +49,23 @@ def greedy_actions(algorithm: str, arrays: dict[str, npt.NDArray[Any]], mdp: Gai
 def follow(
     next_state: IntArray, steps: int, start: int = START_STATE
 ) -> tuple[list[int], list[int]]:
-    """(path, cycle): ``steps`` states visited from ``start`` and the cycle the walk ends in."""
-    path = [start]
+    """(path, cycle): the first ``steps`` states visited from ``start``, and the cycle the walk
+    ends in (it always ends in one: there are finitely many states)."""
+    walk = [start]
     seen = {start: 0}
-    cycle: list[int] = []
     state = start
-    limit = max(steps, len(next_state) + 1)
-    for i in range(1, limit + 1):
+    while True:
         state = int(next_state[state])
-        if not cycle and state in seen:
-            cycle = path[seen[state] :]
-        if i <= steps:
-            path.append(state)
-        elif cycle:
+        if state in seen:
+            cycle = walk[seen[state] :]
             break
-        seen.setdefault(state, i)
+        seen[state] = len(walk)
+        walk.append(state)
+    path = [start]
+    state = start
+    while len(path) < steps:
+        state = int(next_state[state])
+        path.append(state)
     return path[:steps], cycle
 
 

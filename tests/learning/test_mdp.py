@@ -111,3 +111,10 @@ def test_greedy_read_off_and_follow():
     )
     with pytest.raises(ValueError, match="shape"):
         greedy_actions("actor-critic", {"mean": np.zeros(3)}, THREE)
+
+
+def test_follow_finds_the_cycle_even_for_a_short_path():
+    # Found in review: a walk shorter than the way into the cycle reported a wrong cycle.
+    assert follow(np.array([1, 2, 1]), 1) == ([0], [1, 2])
+    assert follow(np.array([1, 2, 3, 1]), 6) == ([0, 1, 2, 3, 1, 2], [1, 2, 3])
+    assert follow(np.array([0]), 3) == ([0, 0, 0], [0])
