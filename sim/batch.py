@@ -29,8 +29,9 @@ How the work is organised (pure numpy):
 * Body-frame displacements per sub-step follow from the length changes (``db_i = sum_{j<i} dlen_j
   + dlen_i / 2``), friction weights from the end-of-sub-step free angles, with the force per unit
   torque from ``pressing_force_n``, the one implementation of that formula.
-* The per-sub-step weighted median over the segments is ``weighted_median_columns``, the same
-  implementation the scalar model uses, on (segments, rows x K) columns.
+* The per-sub-step weighted median over the segments is ``weighted_median_columns``, the
+  vectorised implementation of the tie rule (``Body`` uses the scalar one; tests check that they
+  agree), on (segments, rows x K) columns.
 * Rows whose angles do not change move by exactly 0 and are skipped; with ``workers`` > 1 a large
   batch is shared among processes.
 """

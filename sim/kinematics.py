@@ -19,6 +19,8 @@ Wall contact. The reach equals half the wall width w at the contact angle
 wall; 0 when w/2 <= r0, the segment touching already; +inf when even the largest mechanical angle
 does not reach the wall). Each segment has a FREE angle phi, what its servos command, and an
 ACTUAL angle ``theta = clip(min(phi, theta_c), min_angle, max_angle)``: the wall stops the links.
+An UNWALLED segment (a broken link: its mechanism no longer braces against the wall) is not
+stopped, ``theta = clip(phi, min_angle, max_angle)`` (as if ``theta_c = +inf``), and never presses.
 
 Pressing force. When phi > theta_c the segment presses on the walls. Each of its 4 servos turns by
 half the segment angle, so it has a position error ``e = (phi - theta_c) / 2`` servo-degrees and
@@ -26,7 +28,8 @@ exerts ``tau = min(stiffness * e, torque_cap)`` (a compliant position loop satur
 torque cap, by default the servo's maximum torque). By virtual work (a change d theta of the
 segment angle moves B radially by ``(L/2) cos(theta/2) d theta`` on each side while the servos turn
 by d theta / 2) the total radial force on the walls, both sides together, is
-``F = sum_servos(tau) / (L cos(theta_c / 2))`` with L in metres (``pressing_force_n``).
+``F = sum_servos(tau) / (L cos(theta_c / 2))`` with L in metres (``pressing_force_n``). A
+servo-level caller may give the summed torque of each segment instead (``pressing_torques_nm``).
 
 Friction weights. A pressing segment resists sliding along the wall with ``w = mu * F`` (mu = the
 O-ring's grip friction); any other segment with the small ``rolling_drag_n`` of its casters. A limp
@@ -37,10 +40,16 @@ Motion. Quasi-static Coulomb friction: over a sub-step the actual angles change 
 theta'; segment i moves in the body frame by ``db_i = centre_i(theta') - centre_i(theta)`` and in
 the world by ``dtail + db_i``. The tail displacement is the one that minimises the friction work
 ``sum_i w_i |dtail + db_i|``, i.e. ``dtail = -weighted_median(db, w)``, with the weights evaluated
-at the END of the sub-step (after the move). The weighted median's tie rule matters, because equal
-weights with an even count are common: sort the values, take the cumulative weights c and the total
-W, eps = 1e-9 W; lower = first index with c >= W/2 - eps, upper = first index with c > W/2 + eps;
-the median is (v[lower] + v[upper]) / 2 (``weighted_median``).
+at the END of the sub-step (after the move).
+
+The weighted median's tie rule. It matters, because equal weights with an even count are common.
+Sort the values, take the cumulative weights c and the total W, eps = 1e-9 W
+(``MEDIAN_TIE_EPS``); lower = first index with c >= W/2 - eps, upper = first index with
+c > W/2 + eps; the median is (v[lower] + v[upper]) / 2. It minimises ``sum_i w_i |x - v_i|`` and,
+where a whole interval does, is its midpoint. Weights must be >= 0; where they are all 0 the plain
+(equal-weight) median is returned. Two implementations follow this rule: ``weighted_median`` /
+``weighted_median_columns`` (vectorised) and ``weighted_median_scalar`` (one short list of
+floats); the tests check they agree.
 
 Sub-stepping. A transition from free angles a to b moves every segment's free angle toward its goal
 at the same angular speed (the servo speed limit), so small changes finish first. It lasts
@@ -54,14 +63,24 @@ Accuracy. The scheme is first order in ``substep_deg`` (weights are taken at the
 sub-step, so a segment that starts to press mid-sub-step anchors for all of it); see
 ``RobotParams.substep_deg`` for the measured error of the default.
 
-The same functions serve the vectorised model in ``sim.batch``; ``weighted_median`` (through
-``weighted_median_columns``) and ``pressing_force_n`` are the single implementations of their
-formulas.
+Implementations
+===============
+
+The module-level functions are vectorised (numpy, any shape): the reference formulas, used by the
+batch model in ``sim.batch`` (``weighted_median_columns``, ``pressing_force_n``,
+``contact_angle_deg``, ...). ``Body`` is the scalar model of one robot: the same formulas, in the
+same order, on plain Python floats, because numpy's per-call overhead on arrays of a few segments
+made an array-based sub-step cost about 0.4 ms against some 15 us on floats, and the servo
+simulator (``sim.robot``) takes sub-steps every 5 ms tick. Body takes its contact angles from
+``contact_angle_deg`` itself (one call per wall width, cached); the tests check its friction
+weights against ``friction_weights_n``, its sub-steps against a brute-force minimisation of the
+friction work, and its transitions against ``sim.batch`` (to 1e-9 mm).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, overload
 
 import numpy as np
@@ -184,11 +203,9 @@ class Scratch:
 def weighted_median(values: npt.ArrayLike, weights: npt.ArrayLike, axis: int = -1) -> FloatArray:
     """Weighted median of ``values`` along ``axis`` (vectorised over all other axes).
 
-    Tie rule: sort the values, cumulative weights c, total W, eps = 1e-9 W; lower = first index with
-    c >= W/2 - eps, upper = first index with c > W/2 + eps; the result is (v[lower] + v[upper]) / 2.
-    It minimises ``sum_i w_i |x - v_i|`` and, where a whole interval does, is its midpoint. Weights
-    must be >= 0; where they are all 0 the plain (equal-weight) median is returned. Returns an
-    array with ``axis`` removed (0-d for 1-d input). See ``weighted_median_columns``.
+    Follows the tie rule of the module docstring (weights >= 0; all 0: the plain median). Returns
+    an array with ``axis`` removed (0-d for 1-d input). See ``weighted_median_columns``; for one
+    short list of floats ``weighted_median_scalar`` is much faster.
     """
     v = np.asarray(values, dtype=np.float64)
     w = np.broadcast_to(np.asarray(weights, dtype=np.float64), v.shape)
@@ -208,7 +225,7 @@ def weighted_median(values: npt.ArrayLike, weights: npt.ArrayLike, axis: int = -
 def weighted_median_columns(
     values: FloatArray, weights: FloatArray, scratch: Scratch | None = None
 ) -> FloatArray:
-    """Weighted median of each column of (n, M) arrays: the one implementation of the tie rule.
+    """Weighted median of each column of (n, M) arrays: the tie rule, vectorised.
 
     Without sorting (for n <= 16): the weight strictly below each value is
     ``less_i = sum_j w_j [v_j < v_i]``; then the tie rule's lower value is the largest value
@@ -283,6 +300,40 @@ def _sorted_median(
     columns = np.arange(values.shape[1])
     median: FloatArray = 0.5 * (v_sorted[lower_index, columns] + v_sorted[upper_index, columns])
     return median
+
+
+def weighted_median_scalar(values: Sequence[float], weights: Sequence[float]) -> float:
+    """Weighted median of one short list of floats: the scalar implementation of the tie rule.
+
+    The tie rule of the module docstring, by sorting and one pass over the cumulative weight;
+    ``weighted_median`` gives the same value (tested). For the six segments of one body this takes
+    about 1 us, some fifty times less than ``weighted_median`` on one list (numpy's call overhead).
+    """
+    n = len(values)
+    if n == 0:
+        raise ValueError("weighted_median_scalar of an empty list")
+    total = 0.0
+    for weight in weights:
+        total += weight
+    if total <= 0.0:
+        weights = [1.0] * n
+        total = float(n)
+    eps = MEDIAN_TIE_EPS * total
+    lower_threshold = 0.5 * total - eps
+    upper_threshold = 0.5 * total + eps
+    order = sorted(range(n), key=values.__getitem__)
+    lower = upper = order[-1]  # (only if rounding left every cumulative weight short)
+    found_lower = False
+    cumulative = 0.0
+    for i in order:
+        cumulative += weights[i]
+        if not found_lower and cumulative >= lower_threshold:
+            lower = i
+            found_lower = True
+        if cumulative > upper_threshold:
+            upper = i
+            break
+    return 0.5 * (values[lower] + values[upper])
 
 
 # --------------------------------------------------------------------------------------------
@@ -410,12 +461,29 @@ def free_angles_at(
 # --------------------------------------------------------------------------------------------
 
 
+def _per_segment(values: npt.ArrayLike, n: int, dtype: type[np.generic]) -> list[Any]:
+    """``values`` (a scalar or n of them) as a list of n Python numbers; a list of n as it is."""
+    if isinstance(values, list) and len(values) == n:
+        return values
+    array = np.broadcast_to(np.asarray(values, dtype=dtype), (n,))
+    items: list[Any] = array.tolist()
+    return items
+
+
 class Body:
-    """One robot on its course: tail position, actual and free segment angles.
+    """One robot on its course: tail position, actual and free segment angles (scalar floats).
 
     ``angles_deg`` given to the constructor are the angles the servos command (the free angles,
-    clipped to the mechanical range); the actual angles are those limited by the walls at the
-    starting position. Where no segment presses the two are equal.
+    clipped to the mechanical range; default 0 deg, clipped likewise); the actual angles are those
+    limited by the walls at the starting position. Where no segment presses the two are equal.
+
+    State: ``tail_x_mm`` (assigning it moves the whole body); read only, ``actual_deg``,
+    ``free_deg`` and ``contact_deg``, tuples of floats (the hot-path view, no copies), and
+    ``angles_deg``, ``free_angles_deg``, ``contact_angles_deg()`` and ``segment_centres_x_mm()``,
+    fresh numpy arrays of the same numbers. Per-segment arguments (free angles, torque caps,
+    torques, masks) take any array-like (caps, torques and masks also a scalar for all); plain
+    lists of n Python numbers are used as they are, without conversion. ``params`` must not be
+    replaced (its constants are cached).
     """
 
     def __init__(
@@ -425,40 +493,141 @@ class Body:
         angles_deg: npt.ArrayLike | None = None,
     ) -> None:
         self.params = params
-        n = params.n_segments
-        free = np.zeros(n) if angles_deg is None else self._clip(angles_deg)
-        self.tail_x_mm = float(tail_x_mm)
-        self.free_angles_deg: FloatArray = free
-        self.angles_deg: FloatArray = free.copy()
-        self.angles_deg = self._clip(np.minimum(free, self.contact_angles_deg()))
+        geometry = params.geometry
+        course = params.course
+        servo = params.servo
+        self._n = params.n_segments
+        self._min_deg = geometry.min_angle_deg
+        self._max_deg = geometry.max_angle_deg
+        self._double_link_mm = 2.0 * geometry.link_length_mm
+        self._joint_mm = geometry.joint_length_mm
+        self._lever_m = geometry.link_length_mm / 1000.0
+        self._stiffness = servo.stiffness_nm_per_deg
+        self._max_torque_nm = servo.max_torque_nm
+        self._mu = course.grip_friction
+        self._drag_n = course.rolling_drag_n
+        self._width_at = course.wall_width_at_mm
+        self._contact_of_width: dict[float, float] = {}
+        self._uniform_contact = (
+            (self._contact_at_width(course.wall_width_mm),) * self._n if course.is_uniform else None
+        )
+        if angles_deg is None:
+            free = (self.clip(0.0),) * self._n
+        else:
+            free = tuple(self._clipped(angles_deg))
+        self._tail = float(tail_x_mm)
+        self._free = free
+        self._set_actual(free)  # contact angles where the free angles put the segments
+        contact = self.contact_deg
+        self._set_actual(tuple(self.clip(min(f, c)) for f, c in zip(free, contact, strict=True)))
 
-    def _clip(self, angles_deg: npt.ArrayLike) -> FloatArray:
-        angles = np.asarray(angles_deg, dtype=np.float64)
-        if angles.shape != (self.params.n_segments,):
-            raise ValueError(
-                f"expected {self.params.n_segments} segment angles, got shape {angles.shape}"
-            )
-        geometry = self.params.geometry
-        clipped: FloatArray = np.clip(angles, geometry.min_angle_deg, geometry.max_angle_deg)
-        return clipped
+    # ----------------------------------------------------------------------------------------
+    # State
 
-    def _limp_mask(self, limp: npt.ArrayLike | None) -> BoolArray | None:
-        if limp is None:
-            return None
-        return np.broadcast_to(np.asarray(limp, dtype=np.bool_), (self.params.n_segments,))
+    @property
+    def tail_x_mm(self) -> float:
+        """World x of the tail end."""
+        return self._tail
+
+    @tail_x_mm.setter
+    def tail_x_mm(self, x_mm: float) -> None:
+        self._tail = float(x_mm)
+        self._contact = self._uniform_contact
+
+    @property
+    def actual_deg(self) -> tuple[float, ...]:
+        """Actual angle of each segment (tail first), as limited by the walls."""
+        return self._actual
+
+    @property
+    def free_deg(self) -> tuple[float, ...]:
+        """Free angle of each segment: what its servos command."""
+        return self._free
+
+    @property
+    def angles_deg(self) -> FloatArray:
+        """``actual_deg`` as a numpy array (a copy)."""
+        return np.array(self._actual, dtype=np.float64)
+
+    @property
+    def free_angles_deg(self) -> FloatArray:
+        """``free_deg`` as a numpy array (a copy)."""
+        return np.array(self._free, dtype=np.float64)
+
+    @property
+    def contact_deg(self) -> tuple[float, ...]:
+        """Contact angle of each segment for the wall width at its present world x."""
+        contact = self._contact
+        if contact is None:
+            tail = self._tail
+            width_at = self._width_at
+            at_width = self._contact_at_width
+            contact = tuple(at_width(width_at(tail + c)) for c in self._centres)
+            self._contact = contact
+        return contact
+
+    def contact_angles_deg(self) -> FloatArray:
+        """``contact_deg`` as a numpy array."""
+        return np.array(self.contact_deg, dtype=np.float64)
 
     def segment_centres_x_mm(self) -> FloatArray:
         """World x of each segment's centre (its retentive portion and casters)."""
-        centres: FloatArray = self.tail_x_mm + body_centres_mm(
-            self.angles_deg, self.params.geometry
-        )
+        tail = self._tail
+        return np.array([tail + c for c in self._centres], dtype=np.float64)
+
+    def clip(self, angle_deg: float) -> float:
+        """An angle clipped to the mechanical range."""
+        low = self._min_deg
+        high = self._max_deg
+        return low if angle_deg < low else high if angle_deg > high else angle_deg
+
+    def _clipped(self, angles_deg: npt.ArrayLike) -> list[float]:
+        n = self._n
+        angles: list[Any]
+        if isinstance(angles_deg, list) and len(angles_deg) == n:
+            angles = angles_deg
+        else:
+            array = np.asarray(angles_deg, dtype=np.float64)
+            if array.shape != (n,):
+                raise ValueError(f"expected {n} segment angles, got shape {array.shape}")
+            angles = array.tolist()
+        low = self._min_deg
+        high = self._max_deg
+        return [low if a < low else high if a > high else a for a in angles]
+
+    def _contact_at_width(self, width_mm: float) -> float:
+        """``contact_angle_deg`` of a wall width, remembered (a course has few widths)."""
+        contact = self._contact_of_width.get(width_mm)
+        if contact is None:
+            contact = float(contact_angle_deg(width_mm, self.params.geometry))
+            self._contact_of_width[width_mm] = contact
+        return contact
+
+    def _set_actual(self, actual: tuple[float, ...]) -> None:
+        self._actual = actual
+        self._centres = self._body_centres(actual)
+        self._contact = self._uniform_contact
+
+    def _body_centres(self, angles_deg: Sequence[float]) -> list[float]:
+        """``body_centres_mm`` on floats, in the same order of operations."""
+        double_link = self._double_link_mm
+        joint = self._joint_mm
+        prefix = 0.0
+        centres = []
+        for angle in angles_deg:
+            length = double_link * math.cos(angle * _HALF_RAD_PER_DEG)
+            centres.append(prefix + 0.5 * length)
+            prefix = prefix + (length + joint)
         return centres
 
-    def contact_angles_deg(self) -> FloatArray:
-        """Contact angle of each segment for the wall width at its current world x."""
-        course = self.params.course
-        widths = course.wall_width_at_mm(self.segment_centres_x_mm())
-        return contact_angle_deg(widths, self.params.geometry)
+    # ----------------------------------------------------------------------------------------
+    # Forces and motion
+
+    def relax(self, segment: int) -> None:
+        """A segment nothing drives rests where it is: its free angle becomes its actual angle."""
+        free = list(self._free)
+        free[segment] = self._actual[segment]
+        self._free = tuple(free)
 
     def weights_n(
         self,
@@ -466,17 +635,58 @@ class Body:
         torque_cap_nm: npt.ArrayLike | None = None,
         limp: npt.ArrayLike | None = None,
         pressing_torques_nm: npt.ArrayLike | None = None,
+        unwalled: npt.ArrayLike | None = None,
     ) -> FloatArray:
-        """Friction weights at the current position (default: the body's own free angles)."""
-        free = self.free_angles_deg if free_angles_deg is None else self._clip(free_angles_deg)
-        return friction_weights_n(
+        """Friction weights at the current position (default: the body's own free angles).
+
+        The arguments are those of ``advance``; nothing moves.
+        """
+        n = self._n
+        free = self._free if free_angles_deg is None else self._clipped(free_angles_deg)
+        weights = self._weights(
             free,
-            self.contact_angles_deg(),
-            self.params,
-            torque_cap_nm,
-            self._limp_mask(limp),
-            pressing_torques_nm,
+            self._walls(None if unwalled is None else _per_segment(unwalled, n, np.bool_)),
+            None if torque_cap_nm is None else _per_segment(torque_cap_nm, n, np.float64),
+            None if limp is None else _per_segment(limp, n, np.bool_),
+            None
+            if pressing_torques_nm is None
+            else _per_segment(pressing_torques_nm, n, np.float64),
         )
+        return np.array(weights, dtype=np.float64)
+
+    def _walls(self, unwalled: Sequence[bool] | None) -> Sequence[float]:
+        """Where the walls stop each segment: its contact angle, +inf where unwalled."""
+        contact = self.contact_deg
+        if unwalled is None or not any(unwalled):
+            return contact
+        return [math.inf if u else c for u, c in zip(unwalled, contact, strict=True)]
+
+    def _weights(
+        self,
+        free: Sequence[float],
+        walls: Sequence[float],
+        caps: Sequence[float] | None,
+        limp: Sequence[bool] | None,
+        torques: Sequence[float] | None,
+    ) -> list[float]:
+        """``friction_weights_n`` on floats, in the same order of operations."""
+        drag = self._drag_n
+        weights = []
+        for j in range(self._n):
+            wall = walls[j]
+            phi = free[j]
+            # phi > wall implies a finite wall (a reachable one), so the lever below is > 0.
+            if phi > wall and not (limp is not None and limp[j]):
+                if torques is None:
+                    cap = self._max_torque_nm if caps is None else caps[j]
+                    torque = SERVOS_PER_SEGMENT * min(self._stiffness * ((phi - wall) * 0.5), cap)
+                else:
+                    torque = torques[j]
+                lever_m = self._lever_m * math.cos(wall * _HALF_RAD_PER_DEG)
+                weights.append(self._mu * (max(torque, 0.0) / lever_m))
+            else:
+                weights.append(drag)
+        return weights
 
     def advance(
         self,
@@ -484,31 +694,60 @@ class Body:
         torque_cap_nm: npt.ArrayLike | None = None,
         limp: npt.ArrayLike | None = None,
         pressing_torques_nm: npt.ArrayLike | None = None,
+        unwalled: npt.ArrayLike | None = None,
     ) -> float:
         """One sub-step: the servos now command ``free_angles_deg``; move; return dtail in mm.
 
         Contact angles come from the positions at the start of the sub-step; the actual angles
         become ``min(free, contact)``; the weights are those after the move. Limp segments keep
-        their previous free angle. ``pressing_torques_nm`` (summed per segment) replaces the
-        uniform-servo torque formula for a servo-level caller.
+        their previous free angle and never press; ``unwalled`` segments (a broken link) are not
+        stopped by the wall and never press. ``pressing_torques_nm`` (summed per segment)
+        replaces the uniform-servo torque formula for a servo-level caller.
         """
-        limp_mask = self._limp_mask(limp)
-        free = self._clip(free_angles_deg)
-        if limp_mask is not None:
-            free = np.where(limp_mask, self.free_angles_deg, free)
-        contact = self.contact_angles_deg()
-        geometry = self.params.geometry
-        new_angles = self._clip(np.minimum(free, contact))
-        body_move = body_centres_mm(new_angles, geometry) - body_centres_mm(
-            self.angles_deg, geometry
+        n = self._n
+        return self._advance(
+            self._clipped(free_angles_deg),
+            None if torque_cap_nm is None else _per_segment(torque_cap_nm, n, np.float64),
+            None if limp is None else _per_segment(limp, n, np.bool_),
+            None
+            if pressing_torques_nm is None
+            else _per_segment(pressing_torques_nm, n, np.float64),
+            None if unwalled is None else _per_segment(unwalled, n, np.bool_),
         )
-        weights = friction_weights_n(
-            free, contact, self.params, torque_cap_nm, limp_mask, pressing_torques_nm
+
+    def _advance(
+        self,
+        free: list[float],
+        caps: Sequence[float] | None,
+        limp: Sequence[bool] | None,
+        torques: Sequence[float] | None,
+        unwalled: Sequence[bool] | None,
+    ) -> float:
+        """``advance`` with its arguments as lists, the free angles already clipped."""
+        if limp is not None:
+            previous = self._free
+            free = [previous[j] if limp[j] else free[j] for j in range(self._n)]
+        walls = self._walls(unwalled)
+        low = self._min_deg
+        high = self._max_deg
+        # clip(min(free, wall)), unrolled (this is the simulator's innermost loop).
+        actual = tuple(
+            [
+                low if (a := f if f < w else w) < low else high if a > high else a
+                for f, w in zip(free, walls, strict=True)
+            ]
         )
-        dtail = -float(weighted_median(body_move, weights))
-        self.tail_x_mm += dtail
-        self.angles_deg = new_angles
-        self.free_angles_deg = free
+        self._free = tuple(free)
+        if actual == self._actual:
+            return 0.0
+        old = self._centres
+        centres = self._body_centres(actual)
+        moves = [c - o for c, o in zip(centres, old, strict=True)]
+        dtail = -weighted_median_scalar(moves, self._weights(free, walls, caps, limp, torques))
+        self._tail += dtail
+        self._actual = actual
+        self._centres = centres
+        self._contact = self._uniform_contact
         return dtail
 
     def transition(
@@ -516,20 +755,30 @@ class Body:
         target_deg: npt.ArrayLike,
         torque_cap_nm: npt.ArrayLike | None = None,
         limp: npt.ArrayLike | None = None,
+        unwalled: npt.ArrayLike | None = None,
     ) -> tuple[float, float]:
         """Move the free angles to ``target_deg`` at the servo speed limit, sub-stepped.
 
-        Returns (tail displacement in mm, duration in s). Limp segments do not move.
+        Returns (tail displacement in mm, duration in s). Limp segments do not move; unwalled
+        ones are not stopped by the wall.
         """
-        limp_mask = self._limp_mask(limp)
-        start = self.free_angles_deg.copy()
-        target = self._clip(target_deg)
-        if limp_mask is not None:
-            target = np.where(limp_mask, start, target)
-        max_change = float(np.max(np.abs(target - start)))
+        n = self._n
+        caps = None if torque_cap_nm is None else _per_segment(torque_cap_nm, n, np.float64)
+        limp_list = None if limp is None else _per_segment(limp, n, np.bool_)
+        unwalled_list = None if unwalled is None else _per_segment(unwalled, n, np.bool_)
+        start = self._free
+        target = self._clipped(target_deg)
+        if limp_list is not None:
+            target = [a if held else b for a, b, held in zip(start, target, limp_list, strict=True)]
+        max_change = max(abs(b - a) for a, b in zip(start, target, strict=True))
         n_substeps = substep_count(max_change, self.params.substep_deg)
         displacement = 0.0
         for k in range(1, n_substeps + 1):
-            free = free_angles_at(start, target, max_change * k / n_substeps)
-            displacement += self.advance(free, torque_cap_nm, limp_mask)
+            # free_angles_at on floats: a + sign(b - a) min(|b - a|, progress), b once arrived.
+            progress = max_change * k / n_substeps
+            free = [
+                b if abs(b - a) <= progress else a + progress if b > a else a - progress
+                for a, b in zip(start, target, strict=True)
+            ]
+            displacement += self._advance(free, caps, limp_list, None, unwalled_list)
         return displacement, float(transition_duration_s(max_change, self.params))

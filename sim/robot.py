@@ -14,10 +14,14 @@ friction weights ``mu F`` for pressing segments, the tail moves by minus the wei
 and each servo's shaft goes where the mechanism lets it (``sign theta / 2 + offset``), so a servo
 whose setpoint is beyond the wall loads up and draws current up to stall.
 
-The body step is :class:`_ScalarBody`, the formulas of :meth:`sim.kinematics.Body.advance`
-evaluated on plain floats: for 6 segments numpy's per-call overhead made ``Body.advance`` cost
-about 0.4 ms a sub-step, twenty times the arithmetic, and the control-loop benchmark runs this
-simulator inside its measured cycle. ``tests/sim/test_robot.py`` checks the two agree.
+The body is a :class:`sim.kinematics.Body` (the kinematic model on plain floats, fast enough for
+sub-steps every tick: the control-loop benchmark runs this simulator inside its measured cycle).
+Each tick is cut into sub-steps of at most ``substep_deg`` of free-angle change; per sub-step the
+robot gives :meth:`~sim.kinematics.Body.advance` every segment's free angle and the summed torque
+with which its driving servos press it on the wall (each one's compliant position loop against
+the contact angle, saturating at its own torque cap, so a weak servo grips less). A limp segment
+is first relaxed (:meth:`~sim.kinematics.Body.relax`: it rests where it is) and passed as limp;
+a segment with a broken link is passed as unwalled.
 
 Modelling choices beyond ``DESIGN.md``:
 
@@ -57,6 +61,7 @@ from controller.protocol import (
 )
 from sim.clock import Clock, MonotonicClock
 from sim.faults import Fault, FaultKind, check_targets
+from sim.kinematics import Body
 from sim.params import SERVOS_PER_SEGMENT, RobotParams
 from sim.servo import SimAssumptions, SimServo
 
@@ -129,131 +134,6 @@ _OFF = TorqueMode.OFF
 _SPECIAL_FLAGS = int(CommandFlag.WRITE_FLASH | CommandFlag.REBOOT | CommandFlag.FACTORY_RESET)
 
 
-class _ScalarBody:
-    """``sim.kinematics.Body``'s quasi-static step on plain floats (see the module docstring).
-
-    Extra to Body: ``unwalled`` segments (a broken link) are not stopped by the wall and never
-    press. Otherwise every formula is Body.advance's, in the same order.
-    """
-
-    def __init__(self, params: RobotParams, tail_x_mm: float = 0.0) -> None:
-        geometry = params.geometry
-        course = params.course
-        self.n = params.n_segments
-        self._course = course
-        self._link_mm = geometry.link_length_mm
-        self._lever_m = geometry.link_length_mm / 1000.0
-        self._r0_mm = geometry.axis_offset_mm
-        self._joint_mm = geometry.joint_length_mm
-        self.min_deg = geometry.min_angle_deg
-        self.max_deg = geometry.max_angle_deg
-        self._reach_at_max_mm = geometry.link_length_mm * math.sin(
-            math.radians(geometry.max_angle_deg) / 2.0
-        )
-        self._mu = course.grip_friction
-        self._drag_n = course.rolling_drag_n
-        self._uniform = (
-            [self.contact_angle_deg(course.wall_width_mm)] * self.n if course.is_uniform else None
-        )
-        self.tail_x_mm = float(tail_x_mm)
-        start = self.clip(0.0)
-        self.free_deg = [start] * self.n
-        self.angles_deg = [start] * self.n
-        contact = self.contact_angles_deg()
-        self.angles_deg = [self.clip(min(start, c)) for c in contact]
-        self._centres_mm = self._centres(self.angles_deg)
-
-    def clip(self, angle_deg: float) -> float:
-        return self.min_deg if angle_deg < self.min_deg else min(angle_deg, self.max_deg)
-
-    def contact_angle_deg(self, width_mm: float) -> float:
-        clearance = 0.5 * width_mm - self._r0_mm
-        if clearance >= self._reach_at_max_mm:
-            return math.inf
-        if clearance <= 0.0:
-            return 0.0
-        ratio = min(max(clearance / self._link_mm, 0.0), 1.0)
-        return 2.0 * math.degrees(math.asin(ratio))
-
-    def _centres(self, angles_deg: Sequence[float]) -> list[float]:
-        half = math.pi / 360.0
-        two_l = 2.0 * self._link_mm
-        joint = self._joint_mm
-        prefix = 0.0
-        centres = []
-        for angle in angles_deg:
-            length = two_l * math.cos(angle * half)
-            centres.append(prefix + 0.5 * length)
-            prefix = prefix + (length + joint)
-        return centres
-
-    def contact_angles_deg(self) -> list[float]:
-        """Contact angle of each segment at its present world x."""
-        if self._uniform is not None:
-            return self._uniform
-        tail = self.tail_x_mm
-        width_at = self._course.wall_width_at_mm
-        return [self.contact_angle_deg(width_at(tail + c)) for c in self._centres(self.angles_deg)]
-
-    def advance(
-        self,
-        free_deg: Sequence[float],
-        limp: Sequence[bool],
-        unwalled: Sequence[bool],
-        pressing_torques_nm: Sequence[float],
-        contact_deg: Sequence[float],
-    ) -> float:
-        """One sub-step to ``free_deg`` (contacts from the start of it); returns dtail in mm."""
-        n = self.n
-        clip = self.clip
-        free = [self.free_deg[j] if limp[j] else clip(free_deg[j]) for j in range(n)]
-        walls = [math.inf if unwalled[j] else contact_deg[j] for j in range(n)]
-        new_angles = [clip(min(free[j], walls[j])) for j in range(n)]
-        self.free_deg = free
-        if new_angles == self.angles_deg:
-            return 0.0
-        centres = self._centres(new_angles)
-        old = self._centres_mm
-        moves = [centres[j] - old[j] for j in range(n)]
-        half = math.pi / 360.0
-        weights = []
-        for j in range(n):
-            wall = walls[j]
-            if free[j] > wall and not limp[j]:
-                force = (
-                    max(pressing_torques_nm[j], 0.0) / (self._lever_m * math.cos(wall * half))
-                    if math.isfinite(wall)
-                    else 0.0
-                )
-                weights.append(self._mu * force)
-            else:
-                weights.append(self._drag_n)
-        dtail = -_scalar_weighted_median(moves, weights)
-        self.tail_x_mm += dtail
-        self.angles_deg = new_angles
-        self._centres_mm = centres
-        return dtail
-
-
-def _scalar_weighted_median(values: Sequence[float], weights: Sequence[float]) -> float:
-    """``sim.kinematics.weighted_median``'s tie rule for one short list of floats."""
-    order = sorted(range(len(values)), key=values.__getitem__)
-    total = 0.0
-    cumulative = []
-    for i in order:
-        total += weights[i]
-        cumulative.append(total)
-    if total <= 0.0:
-        cumulative = [float(k + 1) for k in range(len(order))]
-        total = float(len(order))
-    half = 0.5 * total
-    eps = 1e-9 * total
-    last = len(order) - 1
-    lower = next((k for k, c in enumerate(cumulative) if c >= half - eps), last)
-    upper = next((k for k, c in enumerate(cumulative) if c > half + eps), last)
-    return 0.5 * (values[order[lower]] + values[order[upper]])
-
-
 class SimRobot:
     """n segments x 4 simulated servos on one RS485 line, with the body in its channel.
 
@@ -307,7 +187,7 @@ class SimRobot:
         self._reply_rng = random.Random(f"{seed}:replies")
         self._line_rng = random.Random(f"{seed}:line")
         spec = self.params.servo
-        self._body = _ScalarBody(self.params)
+        self._body = Body(self.params)
         self._segments = tuple(
             tuple(range(k * SERVOS_PER_SEGMENT, (k + 1) * SERVOS_PER_SEGMENT)) for k in range(n)
         )
@@ -319,7 +199,7 @@ class SimRobot:
                 spec,
                 assumptions=self.assumptions,
                 position_deg=self._servo_position(
-                    SERVOS_PER_SEGMENT * k + slot, self._body.angles_deg[k]
+                    SERVOS_PER_SEGMENT * k + slot, self._body.actual_deg[k]
                 ),
                 rng=self._noise_rng,
             )
@@ -398,12 +278,12 @@ class SimRobot:
     @property
     def segment_angles_deg(self) -> tuple[float, ...]:
         """Actual exterior angle of each segment (tail first)."""
-        return tuple(self._body.angles_deg)
+        return self._body.actual_deg
 
     @property
     def free_angles_deg(self) -> tuple[float, ...]:
         """Angle each segment's servos command (what it would be without walls)."""
-        return tuple(self._body.free_deg)
+        return self._body.free_deg
 
     @property
     def servo_ids(self) -> list[list[int]]:
@@ -610,8 +490,8 @@ class SimRobot:
             s.moved = moved
             moved_any = moved_any or moved
         body = self._body
-        angles_before = body.angles_deg
-        free_before = list(body.free_deg)
+        angles_before = body.actual_deg
+        free_before = body.free_deg
         supply_before = self._supply_v
         plans = [self._plan_segment(members, previous) for members in self._segments]
         change = max((abs(plan[1] - plan[0]) for plan in plans if plan is not None), default=0.0)
@@ -626,7 +506,7 @@ class SimRobot:
             not moved_any
             and not moved_body
             and not tripped
-            and body.angles_deg == angles_before
+            and body.actual_deg == angles_before
             and body.free_deg == free_before
             and self._supply_v == supply_before
         )
@@ -682,7 +562,7 @@ class SimRobot:
         body = self._body
         clip = body.clip
         stiffness = self.params.servo.stiffness_nm_per_deg
-        contact = body.contact_angles_deg()
+        contact = body.contact_deg
         free: list[float] = []
         limp: list[bool] = []
         unwalled: list[bool] = []
@@ -690,8 +570,8 @@ class SimRobot:
         for j, plan in enumerate(plans):
             if plan is None:
                 # Limp: nothing drives it, so it rests where it is (free = actual), unpressed.
-                body.free_deg[j] = body.angles_deg[j]
-                free.append(body.angles_deg[j])
+                body.relax(j)
+                free.append(body.actual_deg[j])
                 limp.append(True)
                 unwalled.append(any(self.servos[i].broken_link for i in self._segments[j]))
                 torques.append(0.0)
@@ -711,11 +591,11 @@ class SimRobot:
                     tau = cap if tau > cap else -cap if tau < -cap else tau
                     torque += sign * tau
             torques.append(torque)
-        return body.advance(free, limp, unwalled, torques, contact)
+        return body.advance(free, limp=limp, pressing_torques_nm=torques, unwalled=unwalled)
 
     def _settle_servos(self, dt: float) -> bool:
         """Put every shaft where the mechanism lets it; True if a thermal cut-out tripped."""
-        angles = self._body.angles_deg
+        angles = self._body.actual_deg
         signs = self._signs
         offsets = self._offsets
         supply = self._supply_v

@@ -92,18 +92,20 @@ def test_read_timeout_follows_bytes_baud_and_return_delay():
     assert not result.ok and result.error == "timeout"
     waited = line.deadlines[0] - line.write_times[0]
     expected = (8 + 26) * 10 / 115200 + 300e-6 + 0.001
-    assert waited == pytest.approx(expected, abs=2e-4)
+    # The bus takes its start time just before the write is recorded: the gap between the two
+    # can only make the measured wait shorter (by a scheduling delay), never longer.
+    assert expected - 1e-3 < waited <= expected + 1e-6
 
 
 def test_timeout_scales_with_baud_rate():
     waits = []
-    for baud in (57600, 115200, 460800):
+    for baud in (9600, 19200, 38400):  # slow lines: waits of 9-35 ms dwarf scheduling jitter
         line = ScriptedLine(lambda req: b"", baud=baud)
         bus = Bus(line, BusConfig(baud=baud, timeout_margin_s=0.0, retries=0))
         run(bus.transact(p.read_block(1, p.ReplySelect.PRESENT)))
         waits.append(line.deadlines[0] - line.write_times[0])
     assert waits[0] > waits[1] > waits[2]
-    assert waits[0] / waits[2] == pytest.approx(8.0, rel=0.1)
+    assert waits[0] / waits[2] == pytest.approx(4.0, rel=0.05)
 
 
 def test_dead_servo_retries_a_bounded_number_of_times():

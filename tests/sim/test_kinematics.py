@@ -1,4 +1,4 @@
-"""Tests of the kinematic model: geometry, weighted median, forces, the scalar Body and gaits."""
+"""Tests of the kinematic model: geometry, weighted medians, forces, the scalar Body and gaits."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from sim.kinematics import (
     segment_pressing_torque_nm,
     substep_count,
     weighted_median,
+    weighted_median_scalar,
 )
 from sim.params import Course, Geometry, RobotParams, ServoSpec
 
@@ -155,6 +156,7 @@ def test_weighted_median_by_hand(
     values: list[float], weights: list[float], expected: float
 ) -> None:
     assert float(weighted_median(values, weights)) == pytest.approx(expected, abs=1e-12)
+    assert weighted_median_scalar(values, weights) == pytest.approx(expected, abs=1e-12)
 
 
 finite = st.floats(-100.0, 100.0, allow_nan=False, allow_infinity=False)
@@ -182,6 +184,46 @@ def test_weighted_median_minimises_the_friction_work(
     best = min(work(v) for v in values)  # convex, piecewise linear: a value is a minimiser
     assert work(median) <= best + 1e-9 * (1.0 + best), (values, weights, median)
     assert median == pytest.approx(reference_median(values, weights), abs=1e-12)
+    assert weighted_median_scalar(values, weights) == median
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(
+    st.integers(1, 20).flatmap(
+        lambda n: st.tuples(
+            st.lists(st.one_of(finite, lattice), min_size=n, max_size=n),
+            st.lists(st.sampled_from([0.0, 0.25, 0.5, 1.0, 40.0]), min_size=n, max_size=n),
+        )
+    )
+)
+def test_scalar_and_vectorised_weighted_medians_agree(
+    case: tuple[list[float], list[float]],
+) -> None:
+    # Weights from a few values (exact sums: many exact ties, all-zero weights too) and values on
+    # a lattice: the tie rule decides most cases. The two implementations must agree exactly.
+    values, weights = case
+    assert weighted_median_scalar(values, weights) == float(weighted_median(values, weights))
+
+
+def test_scalar_and_vectorised_weighted_medians_agree_on_random_rows() -> None:
+    rng = np.random.default_rng(21)
+    for n in (1, 2, 3, 5, 6, 8, 17, 25):  # 17 and 25: the vectorised one sorts
+        values = rng.integers(-3, 4, (300, n)).astype(float) + rng.choice(
+            [0.0, 0.5, 1e-3], (300, n)
+        )
+        weights = np.where(
+            rng.random((300, n)) < 0.5,
+            rng.choice([0.0, 0.25, 0.25, 40.0], (300, n)),
+            rng.uniform(0.0, 100.0, (300, n)),
+        )
+        weights[::7] = 0.25  # equal weights (an even n ties)
+        weights[::11] = 0.0  # no weight at all: the plain median
+        scalar = [
+            weighted_median_scalar(list(v), list(w)) for v, w in zip(values, weights, strict=True)
+        ]
+        np.testing.assert_array_equal(weighted_median(values, weights), scalar, err_msg=f"n={n}")
+    with pytest.raises(ValueError, match="empty"):
+        weighted_median_scalar([], [])
 
 
 def test_weighted_median_vectorised_equals_row_by_row() -> None:
@@ -376,6 +418,127 @@ def test_advance_takes_torques_from_a_servo_level_model() -> None:
     assert dtail == 0.0
     dtail = body.advance([60.0] + [100.0] * 5, pressing_torques_nm=torques)
     assert dtail == pytest.approx(-(segment_length_mm(60.0) - segment_length_mm(CONTACT_250)))
+
+
+def test_an_unwalled_segment_is_not_stopped_and_never_presses() -> None:
+    unwalled = [False, True, False, False, False, False]
+    body = Body(PARAMS, angles_deg=[100.0, 0.0, 0.0, 0.0, 0.0, 100.0])
+    body.transition([100.0] * 6, unwalled=unwalled)
+    assert body.angles_deg[1] == 100.0  # past the wall's contact angle: nothing stops it
+    assert body.angles_deg[2] == pytest.approx(CONTACT_250)
+    weights = body.weights_n(unwalled=unwalled)
+    assert weights[1] == PARAMS.course.rolling_drag_n
+    assert weights[2] > 10 * PARAMS.course.rolling_drag_n
+    assert body.weights_n()[1] > 10 * PARAMS.course.rolling_drag_n  # walled, it would press
+
+
+def test_a_relaxed_segment_rests_where_it_is() -> None:
+    body = Body(PARAMS, angles_deg=[100.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert body.free_deg[0] == 100.0
+    body.relax(0)
+    assert body.free_deg[0] == body.actual_deg[0] == pytest.approx(CONTACT_250)
+    assert body.weights_n()[0] == PARAMS.course.rolling_drag_n  # touching, no longer pressing
+
+
+def test_the_tuple_and_array_views_of_the_state_agree() -> None:
+    body = Body(PARAMS, tail_x_mm=3.0, angles_deg=np.array([100.0, 20.0, 0.0, 0.0, 40.0, 120.0]))
+    body.transition([0.0, 100.0, 0.0, 100.0, 100.0, 0.0])
+    for view, array in (
+        (body.actual_deg, body.angles_deg),
+        (body.free_deg, body.free_angles_deg),
+        (body.contact_deg, body.contact_angles_deg()),
+    ):
+        assert isinstance(view, tuple)
+        assert all(type(x) is float for x in view)
+        np.testing.assert_array_equal(array, view)
+    array = body.angles_deg
+    array[:] = -1.0  # a copy: the body is untouched
+    assert body.actual_deg[0] != -1.0
+
+
+def test_moving_the_tail_by_hand_updates_the_contact_angles() -> None:
+    body = Body(RobotParams(course=Course(narrowings=((1000.0, 2000.0, 230.0),))))
+    np.testing.assert_array_equal(body.contact_angles_deg(), CONTACT_250)
+    body.tail_x_mm = 1000.0
+    np.testing.assert_array_equal(body.contact_angles_deg(), contact_angle_deg(230.0))
+    np.testing.assert_allclose(body.segment_centres_x_mm(), 1000.0 + body_centres_mm(np.zeros(6)))
+
+
+def brute_force_tail_move(moves: np.ndarray, weights: np.ndarray) -> float:
+    """The tail move minimising the friction work, found by trying every candidate.
+
+    The work ``sum_i w_i |x + m_i|`` is convex and piecewise linear with kinks at x = -m_i, so its
+    minimisers are an interval between two kinks; the model takes the interval's midpoint.
+    """
+    if not np.any(weights > 0.0):
+        weights = np.ones_like(weights)
+    candidates = -moves
+    work = np.array([np.sum(weights * np.abs(x + moves)) for x in candidates])
+    best = work.min()
+    minimisers = candidates[work <= best + 1e-12 * (1.0 + best)]
+    return float(0.5 * (minimisers.min() + minimisers.max()))
+
+
+@pytest.mark.parametrize(
+    "course",
+    [Course(), Course(narrowings=((40.0, 300.0, 220.0), (300.0, 500.0, 320.0)))],
+    ids=["uniform", "narrowings"],
+)
+def test_a_body_sub_step_is_the_model_written_out(course: Course) -> None:
+    """Body.advance against the model built from the vectorised functions, brute-force minimised.
+
+    Random walks of the free angles with limp, unwalled and relaxed segments, torque caps and
+    servo-level torques: the same tail, actual and free angles, sub-step by sub-step.
+    """
+    params = RobotParams(course=course)
+    geometry = params.geometry
+    body = Body(params)
+    tail, actual, free = 0.0, np.zeros(6), np.zeros(6)
+    rng = np.random.default_rng(7)
+    command = np.zeros(6)
+    seen = {"pressing": 0, "unwalled past the wall": 0, "limp pressing": 0, "equal weights": 0}
+    for step in range(600):
+        command = np.clip(command + rng.normal(0.0, 3.0, 6), -5.0, 115.0)
+        if step % 9 == 0:
+            command[rng.integers(6)] = rng.choice([0.0, 100.0, 110.0])
+        limp = rng.random(6) < 0.1
+        unwalled = rng.random(6) < 0.15
+        torques = rng.random(6) * 8.0 if step % 2 else None
+        caps = rng.uniform(-0.2, 2.5, 6) if step % 3 == 0 else None
+        if step % 13 == 0:
+            j = int(rng.integers(6))
+            body.relax(j)
+            free[j] = actual[j]
+
+        # The model, written out with the vectorised functions.
+        contact = contact_angle_deg(
+            course.wall_width_at_mm(tail + body_centres_mm(actual, geometry)), geometry
+        )
+        walls = np.where(unwalled, np.inf, contact)
+        free = np.where(limp, free, np.clip(command, geometry.min_angle_deg, 110.0))
+        new_actual = np.clip(np.minimum(free, walls), geometry.min_angle_deg, 110.0)
+        moves = body_centres_mm(new_actual, geometry) - body_centres_mm(actual, geometry)
+        weights = friction_weights_n(free, walls, params, caps, limp, torques)
+        expected = brute_force_tail_move(moves, weights)
+        np.testing.assert_allclose(
+            body.weights_n(free, caps, limp, torques, unwalled), weights, rtol=1e-12
+        )
+        tail += expected
+        actual = new_actual
+
+        dtail = body.advance(command, caps, limp, torques, unwalled)
+        assert dtail == pytest.approx(expected, abs=1e-9), step
+        assert body.tail_x_mm == pytest.approx(tail, abs=1e-9)
+        np.testing.assert_allclose(body.angles_deg, actual, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(body.free_angles_deg, free)
+
+        pressing = free > walls
+        seen["pressing"] += int(np.any(pressing & ~limp))
+        seen["limp pressing"] += int(np.any((free > contact) & limp & ~unwalled))
+        seen["unwalled past the wall"] += int(np.any(unwalled & (free > contact)))
+        seen["equal weights"] += int(np.any(moves != 0.0) and len(set(weights)) < 6)
+    assert min(seen.values()) > 20, seen  # every case was exercised
+    assert abs(body.tail_x_mm) > 1.0  # the walk went somewhere
 
 
 # ---------------------------------------------------------------------------------------------

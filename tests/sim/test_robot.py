@@ -16,7 +16,6 @@ from sim.robot import (
     DEFAULT_CALIBRATION,
     JointCalibration,
     SimRobot,
-    _ScalarBody,
     default_servo_ids,
 )
 
@@ -285,33 +284,6 @@ def test_narrower_wall_is_gripped_earlier():
     torque_on(robot)
     drive(robot, clock, {0: 100.0}, 0.5)
     assert robot.segment_angles_deg[0] == pytest.approx(contact_angle_deg(230.0))
-
-
-@pytest.mark.parametrize(
-    "course",
-    [Course(), Course(narrowings=((40.0, 300.0, 220.0), (300.0, 500.0, 320.0)))],
-    ids=["uniform", "narrowings"],
-)
-def test_scalar_body_is_the_kinematic_body(course):
-    params = RobotParams(course=course)
-    reference = Body(params)
-    fast = _ScalarBody(params)
-    rng = np.random.default_rng(7)
-    free = np.zeros(6)
-    for step in range(400):
-        free = np.clip(free + rng.normal(0.0, 3.0, 6), 0.0, 110.0)
-        if step % 9 == 0:
-            free[rng.integers(6)] = rng.choice([0.0, 100.0])
-        limp = rng.random(6) < 0.1
-        torques = rng.random(6) * 8.0
-        expected = reference.advance(free, limp=limp, pressing_torques_nm=torques)
-        got = fast.advance(
-            list(free), list(limp), [False] * 6, list(torques), fast.contact_angles_deg()
-        )
-        assert got == pytest.approx(expected, abs=1e-9)
-        assert fast.tail_x_mm == pytest.approx(reference.tail_x_mm, abs=1e-9)
-        assert fast.angles_deg == pytest.approx(list(reference.angles_deg), abs=1e-9)
-    assert abs(reference.tail_x_mm) > 1.0  # the walk went somewhere
 
 
 def test_custom_calibration_offsets():
