@@ -19,6 +19,10 @@ OBJECTIVES = ("mm_per_step", "mm_per_s")
 
 Progress = Callable[[int], None]
 
+#: For the mm-per-second objective, the learners raise rho (the speed the reward is measured
+#: against) from their greedy gait every this many trials.
+RHO_EVERY_TRIALS = 100
+
 
 @dataclass(frozen=True)
 class TrainConfig:
