@@ -309,6 +309,9 @@ class Bus:
         self, request: bytes, servo_id: int, expected: int, expected_range: tuple[int, int] | None
     ) -> tuple[proto.ReplyPacket | None, str | None, str]:
         loop = asyncio.get_running_loop()
+        # Give the loop a turn: a line that answers at once (the in-process simulator) would
+        # otherwise never suspend a cycle of transactions, and starve every other task.
+        await asyncio.sleep(0)
         stale = self.transport.discard_input()
         if stale:
             self._count(servo_id, "junk_bytes", stale)

@@ -12,6 +12,7 @@ import itertools
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 
 import pytest
@@ -37,6 +38,22 @@ def sim_robot() -> Iterator[tuple[SimRobot, ManualClock, str]]:
     register_robot(name, robot)
     yield robot, clock, f"sim://{name}"
     unregister(name)
+
+
+def runqueue_wait_s() -> float:
+    """Time this thread has spent runnable but waiting for a CPU (Linux schedstat)."""
+    with open(f"/proc/self/task/{threading.get_native_id()}/schedstat") as stat:
+        return int(stat.read().split()[1]) / 1e9
+
+
+def loop_gaps_ms(ticks: list[tuple[float, float]]) -> list[float]:
+    """Gaps between ticks less the time the OS kept the thread off the CPU.
+
+    Another process taking the core says nothing about the event loop; what is left is the
+    process's own doing - running, or blocked in a call (a blocking read shows up here however
+    loaded the machine is).
+    """
+    return [1000 * ((t1 - t0) - (w1 - w0)) for (t0, w0), (t1, w1) in itertools.pairwise(ticks)]
 
 
 def goals_for(angles_deg: list[float]) -> dict[int, float]:
@@ -165,12 +182,12 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
     async def go():
         bus = Bus(SerialTransport.open(url))
         loop = asyncio.get_running_loop()
-        ticks: list[float] = []
+        ticks: list[tuple[float, float]] = []
         done = asyncio.Event()
 
         async def ticker():
             while not done.is_set():
-                ticks.append(loop.time())
+                ticks.append((loop.time(), runqueue_wait_s()))
                 await asyncio.sleep(0.001)
 
         task = asyncio.create_task(ticker())
@@ -182,6 +199,7 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
         while loop.time() - started < 1.0:
             await bus.cycle(plan, goals_for([40.0 * (cycles % 2)] * 6))
             cycles += 1
+        ticks.append((loop.time(), runqueue_wait_s()))  # the gap up to the end counts too
         done.set()
         await task
         bus.close()
@@ -191,10 +209,11 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
         ticks, cycles, bus = asyncio.run(go())
     finally:
         unregister(name)
-    gaps_ms = [1000 * (b - a) for a, b in itertools.pairwise(ticks)]
     assert cycles >= 5
     assert bus.counters.replies >= 5 * 24
+    gaps_ms = loop_gaps_ms(ticks)
     assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms over {len(ticks)} ticks"
+    assert len(ticks) >= 200  # a 1 ms ticker over a 1 s run, even with the OS's interruptions
 
 
 def test_echoing_adapter_through_the_simulator():
