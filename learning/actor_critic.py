@@ -1,0 +1,703 @@
+"""Tabular Actor-Critic with a normal-distribution policy per state: the paper's low-memory learner.
+
+The algorithm
+=============
+
+One-step Actor-Critic (Sutton and Barto ch. 13.5) with the Gaussian policy of ch. 13.7, in the
+form of Kimura and Kobayashi's normal-distribution actor-critic that the paper builds on:
+
+* Critic: a table V(s). After a step s -a-> s' with reward r the TD error is
+  ``delta = r + gamma V(s') - V(s)`` and ``V(s) += critic_step * delta``.
+* Actor: per state a normal distribution, a mean ``mu`` and a deviation ``sigma``. A step samples
+  ``x ~ N(mu, sigma)`` and turns it into an action index (see "From x to an action"). The TD
+  error scores the sample: the log-likelihood gradients of the density are ``(x - mu) / sigma^2``
+  and ``((x - mu)^2 - sigma^2) / sigma^3``; scaled by ``sigma^2`` (the usual normalisation: the
+  step no longer depends on the units of the action axis)::
+
+      mu    += actor_step * delta * (x - mu)                          (then clipped to the axis)
+      sigma += sigma_step * delta * ((x - mu)^2 - sigma^2) / sigma    (then clipped to the bounds)
+
+  A sample that did better than the critic expected (delta > 0) pulls the mean toward itself and
+  widens the distribution if it lay beyond one deviation, narrows it if within; a worse one does
+  the opposite. ``actor_step * delta`` is clipped to [-1, 1] so that one sample never throws the
+  mean past itself.
+* The paper's repeat penalty: when the action repeats the previous action, ``delta = -1``. The
+  previous action is the current state here (the next state is the action), so repeating means
+  standing still, a = s (which also moves the robot by exactly 0 and earns no reward).
+
+Two forms of the actor (``config.algorithm``):
+
+* ``"actor-critic"``, the paper's: one mean and one deviation per state over the JOINT action
+  index, a real number in [0, n_actions - 1]: memory "states x 2" plus the critic.
+* ``"actor-critic-factored"``: per state a mean and a deviation for each working segment over its
+  level index 0..L-1. The joint density is the product of the k factors, and each factor gets the
+  update above with the common TD error: that is exactly the gradient of the product's
+  log-likelihood. Memory "states x 2 x k" plus the critic.
+
+The greedy action (``learning.policy``) is the rounded mean: of the joint index, or of each
+segment's level. Following greedy actions from the start state ends in a cycle, the learned gait.
+
+From x to an action
+-------------------
+The paper rounds a sample to the nearest index. What to do with samples beyond the ends matters
+more than it seems: *clipping* them piles the mass of a wide distribution onto the two end
+indices, so the learner over-visits "all segments at 0 deg" and "all at 100 deg" and builds its
+gait around them; *reflecting* them (a wall half an index beyond each end) makes a wide
+distribution uniform, as the paper intends, but doubles the end bins of a narrow one (a mean on an
+end level lands on it twice as often as a mean on an inner level lands on its own). An on-policy
+learner values an action together with its exploration noise, so it comes to prefer the less noisy
+end levels: the factored learner with reflection settles on a 0/100 deg gait at 85 % of the
+3-segment optimum in every seed tried. *Wrapping* (round, then modulo the axis length) gives every
+index the same neighbourhood of noise, and is the factored form's default. The joint form's axis
+has only two ends among 6^k indices, and reflection keeps them next to physically similar
+actions: it is the joint form's default (``BOUNDARY``). The mean itself stays clipped to
+[0, n - 1], so the greedy action is unaffected. The action is a deterministic function of x, so the
+score-function gradient of the density of x stays an unbiased estimate of the gradient of the
+expected return under any of these mappings (``BOUNDARIES``; ``settings.boundary`` selects one).
+
+Step sizes and the deviation schedule
+-------------------------------------
+``config.alpha`` is the critic's step size, as in the paper's TD update. The actor's mean moves with
+``alpha * ACTOR_STEP_RATIO`` and its deviation with ``alpha * SIGMA_STEP_RATIO``. With the mean's
+step as large as the critic's, the mean jumps most of the way to every lucky sample and the search
+never settles (see ``bench/learning.py`` for the measurements behind every default). The
+deviation's gradient, a single-sample estimate of a second moment, is mostly noise: a
+multiplicative random walk whose drift (about -(step delta)^2 per update) collapses sigma within a
+few hundred visits of a state whatever the rewards say. So sigma follows a schedule and its
+gradient only refines it: a ceiling that falls geometrically from ``sigma_init`` at the first trial
+to ``sigma_min`` at ``SCHEDULE_END`` of the trials and stays there; sigma is clipped to
+[sigma_min, ceiling]. (The paper: "The standard deviation becomes smaller at every updating ...
+finally ... the algorithm comes to output one value".) ``sigma_init`` (``config.sigma_init``)
+defaults to half the axis: near-uniform actions at the start, as the paper wants; ``sigma_min``
+(``config.sigma_min``) to 0.3, at which ~10 % of a segment's samples leave the mean's level.
+
+Copying a better neighbour's policy
+-----------------------------------
+A tabular learner knows nothing about a state it has not learned in, and this bites on many
+segments. A good gait is a 2-cycle A <-> B; improving it means changing one segment of B (say),
+which needs both A -> B' and B' -> A. A samples B' often enough, but the critic sees B' through
+B''s own policy, learned (if at all) as a local search around its random initial mean with the
+small late-training sigma, which does not find its way back to A: V(B') stays low, A keeps going
+to B, and the gait is stuck (6 segments: 23-35 mm/step over the seeds tried, although a few
+single-level changes lead from each of those gaits to 39.7 mm/step). Hence, before a state acts,
+it takes over the actor (mean and deviation; the critic keeps its own value) of its best
+*neighbour* - a state that differs in one working segment by one level - when that neighbour's
+value exceeds its own by more than ``imitate_margin`` (reward units; 0 turns this off), unless the
+neighbour's greedy action is the state itself (copied, it would stand still). States one level
+apart are physically almost alike, so the neighbour's policy is a good guess, and the critic then
+judges it; the copy is repeated for as long as the neighbour stays that much better, so a state
+that cannot live up to its neighbour's value keeps its neighbour's policy. On 6 segments this lifts
+every seed tried from 23-35 to 39.7 mm/step; on 3 segments it helps the joint form and does not
+hurt the factored one at its larger default margin (``IMITATE_MARGIN``). The premise fails when
+adjacent levels are far apart (with levels 0 and 100 deg the copies make the joint form stand
+still), so by default it is on only when no two adjacent levels are more than
+``IMITATE_MAX_SPACING_DEG`` apart. It is a departure from the paper's purely tabular learner (a
+little generalisation across states), documented as such.
+
+Rewards
+-------
+* ``objective="mm_per_step"``: the progress toward the target, ``d_{t-1} - d_t``, which is the
+  tail's displacement, divided by ``config.reward_scale_mm``.
+* ``objective="mm_per_s"``: the speed of a gait is a ratio (displacement over time along the
+  cycle). The reward is Dinkelbach's parametric form ``(displacement - rho * duration) /
+  reward_scale_mm``, with rho the best mm/s of any greedy cycle read off the actor so far (every
+  ``RHO_EVERY_TRIALS`` trials; rho = 0 at first, where the reward is the plain displacement).
+  Each rho is the exact speed of a real cycle, so rho never exceeds the optimum; a gait whose mean
+  of ``displacement - rho * duration`` is positive is faster than rho (Dinkelbach's lemma), so the
+  learner keeps climbing while rho rises toward the optimum, where the best gait's mean is 0. This
+  is the semi-Markov average-reward construction (reward minus rate times holding time), with the
+  rate taken from the best gait found rather than from the noisy exploring policy.
+
+Episodes in lockstep
+--------------------
+``config.parallel_episodes`` = P episodes run side by side: every lockstep step samples all P
+actions from the current tables, looks their outcomes up in one batch (the misses computed in one
+``transition_batch`` call), and applies all P updates at once. A state that several episodes occupy
+in the same step gets the *mean* of their updates (a minibatch; the sums are taken in the order of
+a stable sort of the episodes by state, so the result is deterministic), so its step size does not
+grow with the number of episodes that share it. P = 1 is the paper's sequential form exactly.
+``config.trials`` episodes of ``config.steps`` steps are run in all, whatever P is, all from the
+all-contracted state 0; trial i of the result is episode i % P of round i // P.
+
+Outcomes and memory
+-------------------
+Outcomes come from the MDP's dense tables when it has them (k <= 4) and otherwise from an
+``OutcomeCache``, an open-addressing hash table in numpy arrays that computes each distinct
+transition once. The tables are float64 unless that would exceed ``TABLE_BUDGET_BYTES``; then
+they are stored compactly (means and values float32, deviations float16: the deviation only sets
+the exploration scale, three significant digits are plenty), which keeps the 6-segment factored
+form at 1.87 MB instead of 4.85 MB.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from learning.mdp import DENSE_PAIRS_LIMIT, GaitMDP
+from learning.policy import START_STATE, greedy_gait
+from learning.training import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
+from sim.batch import transition_batch
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+AnyArray = npt.NDArray[Any]
+
+#: The two actor forms, as ``config.algorithm`` names them.
+FORMS = ("actor-critic", "actor-critic-factored")
+#: How a sample beyond the ends of the action axis becomes an index (see the module docstring).
+BOUNDARIES = ("wrap", "reflect", "clip")
+#: Storage of the tables: float64, compact (float32 mean/value, float16 sigma), or by budget.
+STORAGES = ("float64", "compact", "auto")
+
+#: The actor's mean step as a fraction of ``config.alpha`` (the critic's step).
+ACTOR_STEP_RATIO = 0.3
+#: The actor's deviation step as a fraction of ``config.alpha``.
+SIGMA_STEP_RATIO = 0.01
+#: The TD error the paper sets when an action repeats the previous one (here: a = s).
+REPEAT_PENALTY = -1.0
+#: Default smallest deviation, in index units.
+DEFAULT_SIGMA_MIN = 0.3
+#: Fraction of the trials by which the deviation ceiling has come down to sigma_min.
+SCHEDULE_END = 0.3
+#: Default value margins (reward units) for copying a neighbour's actor, per form.
+IMITATE_MARGIN = {"actor-critic": 1.5, "actor-critic-factored": 3.0}
+#: Neighbour copying is on by default only when adjacent levels are at most this far apart.
+IMITATE_MAX_SPACING_DEG = 25.0
+#: Default boundary mapping per form.
+BOUNDARY = {"actor-critic": "reflect", "actor-critic-factored": "wrap"}
+#: Above this many bytes of float64 tables, ``storage="auto"`` stores them compactly.
+TABLE_BUDGET_BYTES = 2_000_000
+
+
+@dataclass(frozen=True)
+class ActorCriticSettings:
+    """The learner's numbers; ``from_config`` derives them from a ``TrainConfig``."""
+
+    critic_step: float
+    actor_step: float
+    sigma_step: float
+    sigma_init: float
+    sigma_min: float
+    schedule_end: float = SCHEDULE_END
+    imitate_margin: float = 0.0
+    boundary: str = "wrap"
+    storage: str = "auto"
+    max_actor_step: float = 1.0
+    repeat_penalty: float = REPEAT_PENALTY
+    rho_every_trials: int = RHO_EVERY_TRIALS
+
+    @classmethod
+    def from_config(
+        cls, config: TrainConfig, mdp: GaitMDP, **overrides: Any
+    ) -> ActorCriticSettings:
+        """Settings for ``config`` on ``mdp``; keyword arguments replace single fields."""
+        _check_form(config.algorithm)
+        span = float(axis_size(config.algorithm, mdp) - 1)
+        values: dict[str, Any] = {
+            "critic_step": config.alpha,
+            "actor_step": config.alpha * ACTOR_STEP_RATIO,
+            "sigma_step": config.alpha * SIGMA_STEP_RATIO,
+            "sigma_init": span / 2.0 if config.sigma_init is None else float(config.sigma_init),
+            "sigma_min": DEFAULT_SIGMA_MIN if config.sigma_min is None else float(config.sigma_min),
+            "imitate_margin": IMITATE_MARGIN[config.algorithm]
+            if level_spacing_deg(mdp) <= IMITATE_MAX_SPACING_DEG
+            else 0.0,
+            "boundary": BOUNDARY[config.algorithm],
+        }
+        unknown = set(overrides) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown actor-critic settings: {', '.join(sorted(unknown))}")
+        values.update(overrides)
+        settings = cls(**values)
+        settings.validate()
+        return settings
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first setting that is out of range."""
+        for name in ("critic_step", "actor_step", "sigma_step", "max_actor_step"):
+            value = getattr(self, name)
+            if not 0.0 < value <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {value}")
+        if not (math.isfinite(self.sigma_min) and self.sigma_min > 0.0):
+            raise ValueError(f"sigma_min must be a positive number, got {self.sigma_min}")
+        if not (math.isfinite(self.sigma_init) and self.sigma_init >= self.sigma_min):
+            raise ValueError(
+                f"sigma_init must be a number >= sigma_min ({self.sigma_min}), got "
+                f"{self.sigma_init}"
+            )
+        if not 0.0 < self.schedule_end <= 1.0:
+            raise ValueError(f"schedule_end must be in (0, 1], got {self.schedule_end}")
+        if not (math.isfinite(self.imitate_margin) and self.imitate_margin >= 0.0):
+            raise ValueError(f"imitate_margin must be >= 0, got {self.imitate_margin}")
+        if self.boundary not in BOUNDARIES:
+            raise ValueError(
+                f"unknown boundary {self.boundary!r}: expected one of {', '.join(BOUNDARIES)}"
+            )
+        if self.storage not in STORAGES:
+            raise ValueError(
+                f"unknown storage {self.storage!r}: expected one of {', '.join(STORAGES)}"
+            )
+        if self.rho_every_trials < 1:
+            raise ValueError(f"rho_every_trials must be at least 1, got {self.rho_every_trials}")
+
+    def sigma_ceiling(self, trial: int, trials: int) -> float:
+        """The deviation ceiling at the start of ``trial`` (0-based) of ``trials``."""
+        fraction = trial / (trials * self.schedule_end)
+        if fraction >= 1.0:
+            return self.sigma_min
+        return float(self.sigma_init * (self.sigma_min / self.sigma_init) ** fraction)
+
+
+def _check_form(algorithm: str) -> None:
+    if algorithm not in FORMS:
+        raise ValueError(
+            f"algorithm {algorithm!r} is not an actor-critic form: expected one of "
+            f"{', '.join(FORMS)}"
+        )
+
+
+def level_spacing_deg(mdp: GaitMDP) -> float:
+    """The largest gap between adjacent angle levels of ``mdp``."""
+    levels = np.sort(np.asarray(mdp.levels_deg))
+    return float(np.max(np.diff(levels)))
+
+
+def axis_size(algorithm: str, mdp: GaitMDP) -> int:
+    """Number of indices on the policy's action axis: joint actions, or levels of one segment."""
+    _check_form(algorithm)
+    return mdp.n_actions if algorithm == "actor-critic" else mdp.n_levels
+
+
+def table_dtypes(algorithm: str, mdp: GaitMDP, storage: str = "auto") -> dict[str, np.dtype[Any]]:
+    """The dtypes of the ``mean``, ``sigma`` and ``value`` tables for ``storage``."""
+    if storage not in STORAGES:
+        raise ValueError(f"unknown storage {storage!r}: expected one of {', '.join(STORAGES)}")
+    wide = {name: np.dtype(np.float64) for name in ("mean", "sigma", "value")}
+    if storage == "auto":
+        storage = (
+            "compact"
+            if table_bytes(algorithm, mdp, "float64") > TABLE_BUDGET_BYTES
+            else ("float64")
+        )
+    if storage == "float64":
+        return wide
+    return {
+        "mean": np.dtype(np.float32),
+        "sigma": np.dtype(np.float16),
+        "value": np.dtype(np.float32),
+    }
+
+
+def table_bytes(algorithm: str, mdp: GaitMDP, storage: str = "float64") -> int:
+    """Bytes of the actor and critic tables.
+
+    States x (2 + 1) values for the paper's form, states x (2k + 1) for the factored one, at the
+    item sizes of ``storage``.
+    """
+    _check_form(algorithm)
+    n_states = int(mdp.n_states)
+    if storage == "float64":
+        return (2 + 1 if algorithm == "actor-critic" else 2 * mdp.k + 1) * n_states * 8
+    dtypes = table_dtypes(algorithm, mdp, storage)
+    per_segment = 1 if algorithm == "actor-critic" else mdp.k
+    per_state = per_segment * (dtypes["mean"].itemsize + dtypes["sigma"].itemsize)
+    return (per_state + dtypes["value"].itemsize) * n_states
+
+
+def sample_to_index(x: FloatArray, n: int, boundary: str = "wrap") -> IntArray:
+    """Round real samples to indices 0..n-1, mapping samples beyond the ends by ``boundary``.
+
+    ``"wrap"``: round, then modulo n; ``"reflect"``: fold ``x + 0.5`` with period 2n onto [0, n)
+    (a reflecting wall half an index beyond each end), then floor; ``"clip"``: round, then clip.
+    """
+    if boundary == "wrap":
+        wrapped: IntArray = np.mod(np.rint(x).astype(np.int64), n)
+        return wrapped
+    if boundary == "reflect":
+        y = np.mod(x + 0.5, 2.0 * n)
+        y = np.where(y >= n, 2.0 * n - y, y)
+        reflected: IntArray = np.minimum(y.astype(np.int64), n - 1)
+        return reflected
+    if boundary == "clip":
+        clipped: IntArray = np.clip(np.rint(x), 0, n - 1).astype(np.int64)
+        return clipped
+    raise ValueError(f"unknown boundary {boundary!r}: expected one of {', '.join(BOUNDARIES)}")
+
+
+# ------------------------------------------------------------------------------ outcome lookup
+
+_EMPTY = -1
+_HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: 2^64 / golden ratio
+#: Probe chains this short are finished in plain Python (cheaper than more numpy calls).
+_SCALAR_TAIL = 8
+
+
+class OutcomeCache:
+    """Displacement (mm) and duration (s) of transitions, each computed once by the kinematics.
+
+    For an MDP with dense tables (k <= 4) this is a plain index into ``mdp.tables()``. Otherwise
+    it is an open-addressing hash table with linear probing in three numpy arrays, keyed by
+    ``state * n_states + action``, with vectorised lookups and inserts, so a lockstep step of
+    hundreds of episodes costs a few numpy calls, not a Python loop; it doubles when half full.
+    ``requested`` counts the transitions asked for and ``computed`` those the kinematic model had
+    to compute (each distinct one once).
+    """
+
+    def __init__(self, mdp: GaitMDP, capacity_log2: int = 16) -> None:
+        self.mdp = mdp
+        self.requested = 0
+        self.computed = 0
+        self.dense = mdp.n_states * mdp.n_states <= DENSE_PAIRS_LIMIT
+        self._disp_table: FloatArray | None = None
+        self._dur_table: FloatArray | None = None
+        self._bits = capacity_log2
+        self._keys: IntArray = np.full(1 << capacity_log2, _EMPTY, dtype=np.int64)
+        self._disp: FloatArray = np.zeros(1 << capacity_log2)
+        self._dur: FloatArray = np.zeros(1 << capacity_log2)
+        self.size = 0
+
+    @property
+    def hit_rate(self) -> float | None:
+        """Fraction of the requested transitions served without the kinematic model (sparse
+        cache only; None for dense tables, which are computed in full up front)."""
+        if self.dense or self.requested == 0:
+            return None
+        return 1.0 - self.computed / self.requested
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the hash table's arrays (0 when the MDP's dense tables serve)."""
+        if self.dense:
+            return 0
+        return int(self._keys.nbytes + self._disp.nbytes + self._dur.nbytes)
+
+    def outcomes(self, states: IntArray, actions: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Displacement (mm) and duration (s) of each transition ``states[i] -> actions[i]``."""
+        self.requested += len(states)
+        if self.dense:
+            if self._disp_table is None or self._dur_table is None:
+                self._disp_table, self._dur_table = self.mdp.tables()
+            return self._disp_table[states, actions], self._dur_table[states, actions]
+        keys = states * self.mdp.n_states + actions
+        slots, found = self._find(keys)
+        disp = self._disp[slots]
+        dur = self._dur[slots]
+        if not found.all():
+            missing = np.flatnonzero(~found)
+            new_keys, inverse = np.unique(keys[missing], return_inverse=True)
+            new_states, new_actions = np.divmod(new_keys, self.mdp.n_states)
+            new_disp, new_dur = transition_batch(
+                self.mdp.angles_deg(new_states),
+                self.mdp.angles_deg(new_actions),
+                self.mdp.params,
+                limp=self.mdp.limp,
+                workers=self.mdp.workers,
+            )
+            self.computed += len(new_keys)
+            self._insert(new_keys, new_disp, new_dur)
+            disp[missing] = new_disp[inverse]
+            dur[missing] = new_dur[inverse]
+        return disp, dur
+
+    def _home_slots(self, keys: IntArray) -> IntArray:
+        hashed = keys.astype(np.uint64) * _HASH_MULTIPLIER
+        slots: IntArray = (hashed >> np.uint64(64 - self._bits)).astype(np.int64)
+        return slots
+
+    def _find(self, keys: IntArray) -> tuple[IntArray, BoolArray]:
+        """(slot, found) of each key: its slot if present, else the empty slot ending its probe."""
+        mask = (1 << self._bits) - 1
+        slots = self._home_slots(keys)
+        found = np.zeros(len(keys), dtype=np.bool_)
+        pending = np.arange(len(keys))
+        while pending.size > _SCALAR_TAIL:
+            stored = self._keys[slots[pending]]
+            hit = stored == keys[pending]
+            found[pending[hit]] = True
+            pending = pending[~hit & (stored != _EMPTY)]
+            slots[pending] = (slots[pending] + 1) & mask
+        table = self._keys
+        for i in pending.tolist():
+            key = int(keys[i])
+            slot = int(slots[i])
+            while True:
+                stored_key = int(table[slot])
+                if stored_key == key:
+                    found[i] = True
+                    break
+                if stored_key == _EMPTY:
+                    break
+                slot = (slot + 1) & mask
+            slots[i] = slot
+        return slots, found
+
+    def _insert(self, keys: IntArray, disp: FloatArray, dur: FloatArray) -> None:
+        """Insert distinct keys that are not in the table yet."""
+        if 2 * (self.size + len(keys)) > len(self._keys):
+            self._grow(self.size + len(keys))
+        mask = (1 << self._bits) - 1
+        slots = self._home_slots(keys)
+        pending = np.arange(len(keys))
+        while pending.size:
+            free = np.flatnonzero(self._keys[slots[pending]] == _EMPTY)
+            claim = pending[free]
+            self._keys[slots[claim]] = keys[claim]  # two keys on one slot: the last one gets it
+            claimed = self._keys[slots[claim]] == keys[claim]
+            won = claim[claimed]
+            self._disp[slots[won]] = disp[won]
+            self._dur[slots[won]] = dur[won]
+            settled = np.zeros(len(pending), dtype=np.bool_)
+            settled[free[claimed]] = True
+            pending = pending[~settled]
+            slots[pending] = (slots[pending] + 1) & mask
+        self.size += len(keys)
+
+    def _grow(self, needed: int) -> None:
+        bits = self._bits
+        while (1 << bits) < 2 * needed:
+            bits += 1
+        used = self._keys != _EMPTY
+        keys, disp, dur = self._keys[used], self._disp[used], self._dur[used]
+        self._bits = bits
+        self._keys = np.full(1 << bits, _EMPTY, dtype=np.int64)
+        self._disp = np.zeros(1 << bits)
+        self._dur = np.zeros(1 << bits)
+        self.size = 0
+        self._insert(keys, disp, dur)
+
+
+# ------------------------------------------------------------------------------ the updates
+
+
+def td_errors(
+    states: IntArray,
+    actions: IntArray,
+    rewards: FloatArray,
+    value: AnyArray,
+    gamma: float,
+    repeat_penalty: float = REPEAT_PENALTY,
+) -> FloatArray:
+    """TD errors ``r + gamma V(a) - V(s)`` of a batch of steps, ``repeat_penalty`` where a = s."""
+    delta: FloatArray = rewards + gamma * value[actions].astype(np.float64) - value[states]
+    delta[actions == states] = repeat_penalty
+    return delta
+
+
+def apply_update(
+    states: IntArray,
+    x: FloatArray,
+    delta: FloatArray,
+    tables: dict[str, AnyArray],
+    settings: ActorCriticSettings,
+    sigma_ceiling: float,
+    mean_max: float,
+) -> IntArray:
+    """Apply one lockstep step's critic and actor updates to ``tables`` in place.
+
+    ``states`` (P,) are where the episodes acted, ``x`` their samples ((P,) for the joint form,
+    (P, k) for the factored one) and ``delta`` (P,) the TD errors. ``tables`` holds ``mean`` and
+    ``sigma`` ((S,) or (S, k)) and ``value`` (S,). A state that appears more than once gets the
+    mean of its episodes' updates. Returns the distinct states updated, sorted.
+    """
+    mean, sigma, value = tables["mean"], tables["sigma"], tables["value"]
+    count = len(states)
+    width = 1 if x.ndim == 1 else x.shape[1]
+    samples = x.reshape(count, width)
+    mu = mean[states].reshape(count, width).astype(np.float64)
+    sg = sigma[states].reshape(count, width).astype(np.float64)
+    limit = settings.max_actor_step
+    mean_rate = np.clip(settings.actor_step * delta, -limit, limit)[:, None]
+    sigma_rate = np.clip(settings.sigma_step * delta, -limit, limit)[:, None]
+    offset = samples - mu
+    # One row per episode, [delta, d_mean..., d_sigma...], averaged over the rows of each state.
+    rows = np.empty((count, 1 + 2 * width))
+    rows[:, 0] = delta
+    rows[:, 1 : 1 + width] = mean_rate * offset
+    rows[:, 1 + width :] = sigma_rate * (offset * offset - sg * sg) / sg
+    order = np.argsort(states, kind="stable")
+    ordered = states[order]
+    starts = np.flatnonzero(np.concatenate(([True], ordered[1:] != ordered[:-1])))
+    unique = ordered[starts]
+    sizes = np.diff(np.append(starts, count))
+    change = np.add.reduceat(rows[order], starts, axis=0) / sizes[:, None]
+
+    value[unique] += settings.critic_step * change[:, 0]
+    shape = mean[unique].shape
+    new_mean = mean[unique].reshape(-1, width) + change[:, 1 : 1 + width]
+    mean[unique] = np.clip(new_mean, 0.0, mean_max).reshape(shape)
+    new_sigma = sigma[unique].reshape(-1, width) + change[:, 1 + width :]
+    sigma[unique] = np.clip(new_sigma, settings.sigma_min, sigma_ceiling).reshape(shape)
+    return unique
+
+
+def neighbour_states(states: IntArray, mdp: GaitMDP) -> IntArray:
+    """(B, 2k) states one level away in one working segment (-1 beyond an end level).
+
+    Column 2j is segment j one level lower, column 2j + 1 one level higher.
+    """
+    levels = mdp.levels_array(states)
+    columns = []
+    for j in range(mdp.k):
+        stride = mdp.n_levels**j
+        for step in (-1, 1):
+            inside = (levels[:, j] + step >= 0) & (levels[:, j] + step < mdp.n_levels)
+            columns.append(np.where(inside, states + step * stride, -1))
+    neighbours: IntArray = np.stack(columns, axis=1)
+    return neighbours
+
+
+def imitate_neighbours(
+    algorithm: str, states: IntArray, tables: dict[str, AnyArray], mdp: GaitMDP, margin: float
+) -> int:
+    """Give each of ``states`` the actor (mean and sigma) of its best neighbour, if that one's V
+    beats its own by more than ``margin`` and the neighbour's greedy action is not the state
+    itself (copied, that would stand still). See the module docstring. Returns the copies made.
+    """
+    here = np.unique(states)
+    neighbours = neighbour_states(here, mdp)
+    value = tables["value"]
+    neighbour_value = np.where(neighbours >= 0, value[np.maximum(neighbours, 0)], -np.inf)
+    best = np.argmax(neighbour_value, axis=1)  # ties: the first column, deterministically
+    rows = np.arange(len(here))
+    better = neighbour_value[rows, best] > value[here] + margin
+    if not better.any():
+        return 0
+    target = here[better]
+    source = neighbours[rows, best][better]
+    moves = greedy_of(algorithm, tables["mean"][source], mdp) != target
+    target, source = target[moves], source[moves]
+    for name in ("mean", "sigma"):
+        tables[name][target] = tables[name][source]
+    return len(target)
+
+
+def greedy_of(algorithm: str, means: AnyArray, mdp: GaitMDP) -> IntArray:
+    """The greedy actions of actor means (rows of the ``mean`` table), as ``learning.policy``."""
+    if algorithm == "actor-critic":
+        joint: IntArray = np.clip(np.rint(means), 0, mdp.n_actions - 1).astype(np.int64)
+        return joint
+    levels = np.clip(np.rint(means), 0, mdp.n_levels - 1).astype(np.int64)
+    factored: IntArray = levels @ (mdp.n_levels ** np.arange(mdp.k, dtype=np.int64))
+    return factored
+
+
+# ------------------------------------------------------------------------------ training
+
+
+def train_actor_critic(
+    mdp: GaitMDP,
+    config: TrainConfig,
+    progress: Progress | None = None,
+    settings: ActorCriticSettings | None = None,
+) -> TrainResult:
+    """Train the paper's (or the factored) Actor-Critic on ``mdp`` as ``config`` says.
+
+    ``settings`` overrides what ``ActorCriticSettings.from_config(config, mdp)`` would choose.
+    """
+    _check_form(config.algorithm)
+    if settings is None:
+        settings = ActorCriticSettings.from_config(config, mdp)
+    else:
+        settings.validate()
+    started = time.perf_counter()
+    factored = config.algorithm == "actor-critic-factored"
+    n_axis = axis_size(config.algorithm, mdp)
+    mean_max = float(n_axis - 1)
+    rng = np.random.default_rng(config.seed)
+    dtypes = table_dtypes(config.algorithm, mdp, settings.storage)
+    shape: tuple[int, ...] = (mdp.n_states, mdp.k) if factored else (mdp.n_states,)
+    tables: dict[str, AnyArray] = {
+        "mean": rng.uniform(0.0, mean_max, size=shape).astype(dtypes["mean"]),
+        "sigma": np.full(shape, settings.sigma_init, dtype=dtypes["sigma"]),
+        "value": np.zeros(mdp.n_states, dtype=dtypes["value"]),
+    }
+    mean, sigma, value = tables["mean"], tables["sigma"], tables["value"]
+    powers = mdp.n_levels ** np.arange(mdp.k, dtype=np.int64)
+    cache = OutcomeCache(mdp)
+
+    per_s = config.objective == "mm_per_s"
+    rho = 0.0  # mm/s of the best greedy cycle so far (mm/s objective only)
+    rho_history: list[list[float]] = []
+    next_rho_trial = settings.rho_every_trials
+    copies = 0
+
+    trial_rewards = np.zeros(config.trials)
+    done = 0
+    while done < config.trials:
+        width = min(config.parallel_episodes, config.trials - done)
+        ceiling = settings.sigma_ceiling(done, config.trials)
+        np.minimum(sigma, ceiling, out=sigma)
+        states = np.full(width, START_STATE, dtype=np.int64)
+        totals = np.zeros(width)
+        for _ in range(config.steps):
+            if settings.imitate_margin > 0.0:
+                copies += imitate_neighbours(
+                    config.algorithm, states, tables, mdp, settings.imitate_margin
+                )
+            if factored:
+                noise = rng.standard_normal((width, mdp.k))
+                x = mean[states] + sigma[states].astype(np.float64) * noise
+                actions = sample_to_index(x, n_axis, settings.boundary) @ powers
+            else:
+                x = mean[states] + sigma[states].astype(np.float64) * rng.standard_normal(width)
+                actions = sample_to_index(x, n_axis, settings.boundary)
+            disp, dur = cache.outcomes(states, actions)
+            rewards = ((disp - rho * dur) if per_s else disp) / config.reward_scale_mm
+            totals += rewards
+            delta = td_errors(
+                states, actions, rewards, value, config.gamma, settings.repeat_penalty
+            )
+            apply_update(states, x, delta, tables, settings, ceiling, mean_max)
+            states = actions
+        trial_rewards[done : done + width] = totals
+        done += width
+        if per_s and (done >= next_rho_trial or done == config.trials):
+            next_rho_trial = done + settings.rho_every_trials
+            cycle_rate = greedy_rate(config.algorithm, tables, mdp)
+            if cycle_rate > rho:
+                rho = cycle_rate
+                rho_history.append([done, rho])
+        if progress is not None:
+            progress(done)
+
+    path, cycle = greedy_gait(config.algorithm, tables, mdp, config.steps)
+    wall_s = time.perf_counter() - started
+    extra: dict[str, Any] = {
+        "settings": asdict(settings),
+        "dtypes": {name: str(array.dtype) for name, array in tables.items()},
+        "transitions": cache.requested,
+        "computed_transitions": cache.computed if not cache.dense else None,
+        "cache": "dense" if cache.dense else "hash",
+        "cache_hit_rate": cache.hit_rate,
+        "cache_entries": cache.size,
+        "cache_bytes": cache.nbytes,
+        "neighbour_copies": copies,
+    }
+    if per_s:
+        extra["rho_mm_per_s"] = rho
+        extra["rho_history"] = rho_history
+    return TrainResult(
+        config=config,
+        arrays=tables,
+        trial_rewards=trial_rewards,
+        greedy_cycle=cycle,
+        greedy_path=path,
+        wall_s=wall_s,
+        table_bytes=int(sum(array.nbytes for array in tables.values())),
+        extra=extra,
+    )
+
+
+def greedy_rate(algorithm: str, tables: dict[str, AnyArray], mdp: GaitMDP) -> float:
+    """mm/s of the current greedy cycle (0 if it stands still or goes backward)."""
+    _path, cycle = greedy_gait(algorithm, tables, mdp, 1)
+    if len(cycle) < 2:
+        return 0.0
+    return max(0.0, mdp.cycle_speed(cycle)[1])
