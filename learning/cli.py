@@ -41,8 +41,9 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
+from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from controller.errors import WormdError
 from learning.baselines import Baseline, baselines
 from learning.mdp import MIN_WORKING_SEGMENTS, GaitMDP
@@ -62,7 +63,6 @@ from sim.batch import shutdown_workers
 from sim.params import RobotParams
 
 PROG = "wormlearn"
-EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 DEFAULT_SEGMENTS = 6
 UNITS = {"mm_per_step": "mm/step", "mm_per_s": "mm/s"}
@@ -72,33 +72,6 @@ Learner = Callable[[GaitMDP, TrainConfig, Progress | None], TrainResult]
 
 _SIZE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?)\s*([kmgt]?)(i?)(b?)\s*$", re.I)
 _SIZE_POWERS = {"": 0, "k": 1, "m": 2, "g": 3, "t": 4}
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
-
-
-# ----------------------------------------------------------------------------------- argument types
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
 
 
 def _float(text: str) -> float:
@@ -143,15 +116,15 @@ def _size(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description="Learn, evaluate and compare gaits offline.")
-    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    parser = OneLineParser(prog=PROG, description="Learn, evaluate and compare gaits offline.")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     commands.required = True
 
     def robot_options(sub: argparse.ArgumentParser, default_segments: int | None) -> None:
         default = "the file's" if default_segments is None else str(default_segments)
         sub.add_argument(
             "--segments",
-            type=_positive_int,
+            type=positive_int,
             default=default_segments,
             help=f"number of segments (default {default})",
         )
@@ -168,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     def workers_option(sub: argparse.ArgumentParser) -> None:
         sub.add_argument(
             "--workers",
-            type=_positive_int,
+            type=positive_int,
             default=1,
             help="processes computing the outcome tables (default 1)",
         )
@@ -184,13 +157,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--trials",
-        type=_positive_int,
+        type=positive_int,
         default=TrainConfig.trials,
         help=f"trials (episodes) (default {TrainConfig.trials})",
     )
     train.add_argument(
         "--steps",
-        type=_positive_int,
+        type=positive_int,
         default=TrainConfig.steps,
         help=f"steps per trial (default {TrainConfig.steps})",
     )
@@ -204,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_float,
         help=f"discount (default {TrainConfig.gamma}, Q-learning {PAPER_GAMMA})",
     )
-    train.add_argument("--seed", type=_int, default=0, help="random seed (default 0)")
+    train.add_argument("--seed", type=integer, default=0, help="random seed (default 0)")
     train.add_argument(
         "--objective",
         choices=OBJECTIVES,
@@ -213,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument(
         "--parallel",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         metavar="B",
         help="episodes run in lockstep (default 1: the paper's sequential trials)",

@@ -21,8 +21,8 @@ import time
 import tty
 from collections.abc import Sequence
 from types import FrameType
-from typing import NoReturn
 
+from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from controller.errors import ConfigError
 from sim.clock import MonotonicClock
 from sim.faults import check_targets, load_scenario
@@ -30,36 +30,11 @@ from sim.params import RobotParams
 from sim.robot import SimRobot
 
 PROG = "wormsim"
-EXIT_USAGE = 2
 _READ_CHUNK = 4096
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = OneLineParser(
         prog=PROG,
         description="Run the simulated peristaltic robot as a fake RS485 servo bus.",
     )
@@ -69,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve on a new pseudo-terminal; its path is the first line on stdout",
     )
     parser.add_argument(
-        "--segments", type=_positive_int, default=6, help="number of segments (default 6)"
+        "--segments", type=positive_int, default=6, help="number of segments (default 6)"
     )
     parser.add_argument("--faults", metavar="FILE", help="YAML fault scenario to inject")
     parser.add_argument(
@@ -78,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="deliver replies only after their wire time (bytes x 10 / baud + return delay)",
     )
     parser.add_argument(
-        "--baud", type=_positive_int, default=115200, help="baud rate for the wire time"
+        "--baud", type=positive_int, default=115200, help="baud rate for the wire time"
     )
-    parser.add_argument("--seed", type=_int, default=0, help="seed of the random fault effects")
+    parser.add_argument("--seed", type=integer, default=0, help="seed of the random fault effects")
     parser.add_argument(
         "--echo", action="store_true", help="echo the host's bytes back first (one-wire adapter)"
     )
