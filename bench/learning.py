@@ -7,7 +7,7 @@ Prints ONE JSON object on stdout (progress goes to stderr). Parts:
   forms, seeds 0-4: the greedy gait's mm/step as a fraction of the exact optimum
   (``learning.optimum``; 10.65 mm/step), median over the seeds; the same for the mm/s objective
   against ``optimum(mdp, "mm_per_s")``.
-* ``four``: 4 segments (optimum 20.15 mm/step, ~20 s to compute), both forms, seeds 0-4, with the
+* ``four``: 4 segments (optimum 20.15 mm/step, 8-20 s to compute), both forms, seeds 0-4, with the
   budget in ``BUDGETS["four"]``; and the mm/s objective.
 * ``six``: 6 segments, the paper's full budget (45,000 trials x 140 steps = 6.3 million steps,
   alpha 0.4, gamma 0.7), seed 0, timed alone: wall time, the greedy gait's speed against the
@@ -34,7 +34,7 @@ paper's budget, median fraction of the optimum):
   all-100 deg states, 0.69; reflected: 0.82-0.91; the factored form with reflection settles on
   a 0/100 deg gait in every seed (0.85), wrapped 0.99;
 * copying a better neighbour's actor: joint form 0.85 -> 0.98, factored 0.99 -> 1.00; on 6
-  segments 23-35 mm/step without it, 39.7 with it (5 of 5 seeds);
+  segments 23-35 mm/step without it (over the settings tried), 39.7 with it (seeds 0-4);
 * lockstep width P: 1 to 64 change little on 3 segments (0.86-0.91 without neighbour copying),
   P = 32 is worse than 8 with it (0.91 vs 1.00); 6 segments use P = 1024 (44 rounds), which
   keeps the per-step overhead and the miss batches large enough for the 60 s budget.

@@ -78,7 +78,7 @@ segments. A good gait is a 2-cycle A <-> B; improving it means changing one segm
 which needs both A -> B' and B' -> A. A samples B' often enough, but the critic sees B' through
 B''s own policy, learned (if at all) as a local search around its random initial mean with the
 small late-training sigma, which does not find its way back to A: V(B') stays low, A keeps going
-to B, and the gait is stuck (6 segments: 23-35 mm/step over the seeds tried, although a few
+to B, and the gait is stuck (6 segments: 23-35 mm/step over the settings tried, although a few
 single-level changes lead from each of those gaits to 39.7 mm/step). Hence, before a state acts,
 it takes over the actor (mean and deviation; the critic keeps its own value) of its best
 *neighbour* - a state that differs in one working segment by one level - when that neighbour's
@@ -87,12 +87,22 @@ neighbour's greedy action is the state itself (copied, it would stand still). St
 apart are physically almost alike, so the neighbour's policy is a good guess, and the critic then
 judges it; the copy is repeated for as long as the neighbour stays that much better, so a state
 that cannot live up to its neighbour's value keeps its neighbour's policy. On 6 segments this lifts
-every seed tried from 23-35 to 39.7 mm/step; on 3 segments it helps the joint form and does not
-hurt the factored one at its larger default margin (``IMITATE_MARGIN``). The premise fails when
-adjacent levels are far apart (with levels 0 and 100 deg the copies make the joint form stand
-still), so by default it is on only when no two adjacent levels are more than
+the factored form to 39.7 mm/step in every seed tried (0-4); on 3 segments it helps the joint form
+and does not hurt the factored one at its larger default margin (``IMITATE_MARGIN``). The
+premise fails when adjacent levels are far apart (with levels 0 and 100 deg the copies make the
+joint form stand still), so by default it is on only when no two adjacent levels are more than
 ``IMITATE_MAX_SPACING_DEG`` apart. It is a departure from the paper's purely tabular learner (a
 little generalisation across states), documented as such.
+
+Which form converges
+--------------------
+The factored form (``bench/learning.py`` has the figures): on 3 and 4 segments its greedy gait is
+the exact mm/step optimum in most seeds and its median is within a few per cent of the mm/s
+optimum; on 6 segments it finds a 39.7 mm/step gait, faster than the paper's two-motion gait.
+The paper's joint form does well on 3 segments (~98 % of the optimum) and passably on 4 (~92 %),
+but not on 6 (~29 mm/step) nor for mm/s: a Gaussian over the joint index explores the tail
+segment at a small deviation and the head segment only at a deviation of thousands of indices,
+so once the deviation is small it can no longer change any segment but the tail.
 
 Rewards
 -------
