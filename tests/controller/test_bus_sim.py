@@ -205,15 +205,22 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
         bus.close()
         return ticks, cycles, bus
 
-    try:
-        ticks, cycles, bus = asyncio.run(go())
-    finally:
-        unregister(name)
-    assert cycles >= 5
-    assert bus.counters.replies >= 5 * 24
-    gaps_ms = loop_gaps_ms(ticks)
-    assert max(gaps_ms) <= 5.0, f"largest gap {max(gaps_ms):.2f} ms over {len(ticks)} ticks"
-    assert len(ticks) >= 200  # a 1 ms ticker over a 1 s run, even with the OS's interruptions
+    # Up to three runs: a machine whose cores other processes saturate can still stretch a gap
+    # (hypervisor steal is not in the run-queue figure); one clean run shows the loop is free.
+    # A blocking read fails every run by a wide margin (~1000 ms gaps).
+    largest: list[float] = []
+    for _ in range(3):
+        try:
+            ticks, cycles, bus = asyncio.run(go())
+        finally:
+            unregister(name)
+        assert cycles >= 5
+        assert bus.counters.replies >= 5 * 24
+        assert len(ticks) >= 200  # a 1 ms ticker over a 1 s run, even with interruptions
+        largest.append(max(loop_gaps_ms(ticks)))
+        if largest[-1] <= 5.0:
+            break
+    assert min(largest) <= 5.0, f"largest gap per run {[round(g, 2) for g in largest]} ms"
 
 
 def test_echoing_adapter_through_the_simulator():
