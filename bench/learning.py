@@ -10,9 +10,18 @@ Prints ONE JSON object on stdout (progress goes to stderr). Parts:
 * ``four``: 4 segments (optimum 20.15 mm/step, 8-20 s to compute), both forms, seeds 0-4, with the
   budget in ``BUDGETS["four"]``; and the mm/s objective.
 * ``six``: 6 segments, the paper's full budget (45,000 trials x 140 steps = 6.3 million steps,
-  alpha 0.4, gamma 0.7), seed 0, timed alone: wall time, the greedy gait's speed against the
-  paper's two-motion gait and the regressive wave, the tables' bytes, the outcome cache's hit
-  rate.
+  alpha 0.4, gamma 0.7), seed 0 (``--six-seeds`` for more), timed alone: wall time, the greedy
+  gait's speed against the paper's two-motion gait and the regressive wave, the tables' bytes,
+  the outcome cache's hit rate.
+
+Not run by default (``--only``; EXPERIMENTS.md):
+
+* ``qlearning``: experiment 1's other half, Q-learning with the paper's settings (alpha 0.7,
+  gamma 0.4, Boltzmann selection, sequential trials) on 3 segments, the same budget and seeds;
+  with ``three`` in the same run, each seed's Q-learning gait is compared with the Actor-Critic
+  gaits (``same_gait_as_*``: the same cycle of states, whatever step it starts on).
+* ``five``: 5 segments (no exact optimum: 6^5 states make the transition graph 60 million
+  edges), both forms with the six-segment budget, against the two-motion gait and the wave.
 
 The headline keys (``three_seg_fraction_of_optimum_median``, ``four_seg_...``, ``six_seg_...``)
 are those of the factored form (``headline_form``), the one that reaches the targets; the paper's
@@ -64,7 +73,8 @@ from learning.training import TrainConfig, TrainResult
 from sim.gaits import regressive_wave, two_motion_gait
 from sim.params import RobotParams
 
-PARTS = ("three", "four", "six")
+PARTS = ("three", "four", "six", "qlearning", "five")
+DEFAULT_PARTS = ("three", "four", "six")
 SEEDS = (0, 1, 2, 3, 4)
 JOINT, FACTORED = FORMS
 HEADLINE_FORM = FACTORED
@@ -75,8 +85,10 @@ BUDGETS: dict[str, dict[str, Any]] = {
     "three": {"trials": 3000, "steps": 40, "alpha": 0.6, "gamma": 0.9, "parallel_episodes": 8},
     "four": {"trials": 10000, "steps": 80, "alpha": 0.6, "gamma": 0.9, "parallel_episodes": 8},
     "six": {"trials": 45000, "steps": 140, "alpha": 0.4, "gamma": 0.7, "parallel_episodes": 1024},
+    "qlearning": {"trials": 3000, "steps": 40, "alpha": 0.7, "gamma": 0.4, "parallel_episodes": 1},
+    "five": {"trials": 45000, "steps": 140, "alpha": 0.4, "gamma": 0.7, "parallel_episodes": 1024},
 }
-SEGMENTS = {"three": 3, "four": 4, "six": 6}
+SEGMENTS = {"three": 3, "four": 4, "six": 6, "qlearning": 3, "five": 5}
 
 
 def log(message: str) -> None:
@@ -102,12 +114,12 @@ def run_summary(mdp: GaitMDP, result: TrainResult) -> dict[str, Any]:
         "gait_deg": gait["cycle_deg"],
         "wall_s": result.wall_s,
         "table_bytes": result.table_bytes,
-        "table_dtypes": extra["dtypes"],
-        "transitions": extra["transitions"],
-        "computed_transitions": extra["computed_transitions"],
-        "cache": extra["cache"],
-        "cache_hit_rate": extra["cache_hit_rate"],
-        "neighbour_copies": extra["neighbour_copies"],
+        "table_dtypes": extra.get("dtypes"),
+        "transitions": extra.get("transitions"),
+        "computed_transitions": extra.get("computed_transitions"),
+        "cache": extra.get("cache"),
+        "cache_hit_rate": extra.get("cache_hit_rate"),
+        "neighbour_copies": extra.get("neighbour_copies"),
         "last_100_trials_mean_reward": float(result.trial_rewards[-100:].mean()),
         "rho_mm_per_s": extra.get("rho_mm_per_s"),
     }
@@ -189,6 +201,65 @@ def small_part(part: str, seeds: Sequence[int], processes: int) -> dict[str, Any
     return out
 
 
+def same_cycle(a: Sequence[int], b: Sequence[int]) -> bool:
+    """Whether two gaits are the same cycle of states, whatever step each starts on."""
+    if len(a) != len(b):
+        return False
+    return any(list(a[i:]) + list(a[:i]) == list(b) for i in range(len(a)))
+
+
+def qlearning_part(seeds: Sequence[int], processes: int) -> dict[str, Any]:
+    """Experiment 1's Q-learning: 3 segments, the paper's settings, against the exact optimum."""
+    mdp = GaitMDP(RobotParams(n_segments=SEGMENTS["qlearning"]))
+    best = optimum(mdp, "mm_per_step")
+    runs = run_jobs(
+        mdp, [("qlearning", "q-learning", seed, "mm_per_step") for seed in seeds], processes
+    )
+    for run in runs:
+        run["fraction_of_optimum"] = run["mm_per_step"] / best.mm_per_step
+    fractions = [run["fraction_of_optimum"] for run in runs]
+    log(
+        f"[qlearning] median {statistics.median(fractions):.3f}, "
+        f"per seed {[round(f, 3) for f in fractions]}"
+    )
+    return {
+        "segments": mdp.params.n_segments,
+        "budget": BUDGETS["qlearning"],
+        "seeds": list(seeds),
+        "optimum_mm_per_step": best.mm_per_step,
+        "fraction_of_optimum_median": statistics.median(fractions),
+        "fraction_of_optimum_min": min(fractions),
+        "runs": runs,
+    }
+
+
+def five_part(seeds: Sequence[int], processes: int) -> dict[str, Any]:
+    """Five segments: both forms against the baselines (no exact optimum at this size)."""
+    n = SEGMENTS["five"]
+    mdp = GaitMDP(RobotParams(n_segments=n))
+    out: dict[str, Any] = {
+        "segments": n,
+        "budget": BUDGETS["five"],
+        "seeds": list(seeds),
+        "two_motion_mm_per_step": mdp.cycle_speed(mdp.gait_states(two_motion_gait(n)))[0],
+        "regressive_wave_mm_per_step": mdp.cycle_speed(mdp.gait_states(regressive_wave(n)))[0],
+    }
+    jobs: list[Job] = [
+        ("five", algorithm, seed, "mm_per_step") for algorithm in FORMS for seed in seeds
+    ]
+    runs = run_jobs(mdp, jobs, processes)
+    for algorithm in FORMS:
+        mine = [r for r in runs if r["algorithm"] == algorithm]
+        speeds = [r["mm_per_step"] for r in mine]
+        out["factored" if algorithm == FACTORED else "joint"] = {
+            "mm_per_step_median": statistics.median(speeds),
+            "mm_per_step_min": min(speeds),
+            "runs": mine,
+        }
+        log(f"[five] {algorithm}: per seed {[round(v, 2) for v in speeds]} mm/step")
+    return out
+
+
 def six_part(seeds: Sequence[int]) -> dict[str, Any]:
     """Six segments, the paper's full budget, each run timed on its own."""
     mdp = GaitMDP(RobotParams(n_segments=6))
@@ -240,6 +311,25 @@ def headline(parts: dict[str, Any]) -> dict[str, Any]:
             flat[f"{prefix}_joint_mm_per_s_fraction_of_optimum_median"] = data["joint_mm_per_s"][
                 "fraction_of_optimum_median"
             ]
+    if "qlearning" in parts:
+        data = parts["qlearning"]
+        flat["three_seg_qlearning_fraction_of_optimum_median"] = data["fraction_of_optimum_median"]
+        if "three" in parts:
+            for form in ("joint", "factored"):
+                by_seed = {r["seed"]: r for r in parts["three"][f"{form}_mm_per_step"]["runs"]}
+                same = []
+                for run in data["runs"]:
+                    other = by_seed.get(run["seed"])
+                    if other is not None:
+                        run[f"same_gait_as_{form}"] = same_cycle(run["gait_deg"], other["gait_deg"])
+                        same.append(run[f"same_gait_as_{form}"])
+                flat[f"three_seg_qlearning_same_gait_as_{form}_seeds"] = sum(same)
+    if "five" in parts:
+        data = parts["five"]
+        flat["five_seg_speed_mm_per_step_median"] = data["factored"]["mm_per_step_median"]
+        flat["five_seg_joint_speed_mm_per_step_median"] = data["joint"]["mm_per_step_median"]
+        flat["five_seg_two_motion_mm_per_step"] = data["two_motion_mm_per_step"]
+        flat["five_seg_regressive_wave_mm_per_step"] = data["regressive_wave_mm_per_step"]
     if "six" in parts:
         data = parts["six"]
         best = data["factored"]["runs"][0]
@@ -267,14 +357,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument(
         "--only",
-        default=",".join(PARTS),
-        help="comma-separated parts to run: three, four, six (default: all)",
+        default=",".join(DEFAULT_PARTS),
+        help=f"comma-separated parts to run, of {', '.join(PARTS)} "
+        f"(default: {','.join(DEFAULT_PARTS)})",
     )
     parser.add_argument(
         "--seeds",
         type=int,
         default=len(SEEDS),
-        help="seeds 0..N-1 for the three- and four-segment parts (default 5)",
+        help="seeds 0..N-1 for every part but six (default 5)",
     )
     parser.add_argument(
         "--six-seeds", type=int, default=1, help="seeds 0..N-1 for the six-segment part (default 1)"
@@ -283,7 +374,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--jobs",
         type=int,
         default=2,
-        help="processes for the three- and four-segment runs (default 2)",
+        help="processes for the runs of every part but six (default 2)",
     )
     args = parser.parse_args(argv)
     wanted = [part.strip() for part in args.only.split(",") if part.strip()]
@@ -297,6 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "three": lambda: small_part("three", range(args.seeds), args.jobs),
         "four": lambda: small_part("four", range(args.seeds), args.jobs),
         "six": lambda: six_part(range(args.six_seeds)),
+        "qlearning": lambda: qlearning_part(range(args.seeds), args.jobs),
+        "five": lambda: five_part(range(args.seeds), args.jobs),
     }
     parts = {part: steps[part]() for part in PARTS if part in wanted}
     rss = peak_rss()

@@ -58,7 +58,14 @@ from learning.qlearning import (
     train_q,
 )
 from learning.store import StoredPolicy, load, save_result
-from learning.training import ALGORITHMS, OBJECTIVES, Progress, TrainConfig, TrainResult
+from learning.training import (
+    ALGORITHMS,
+    OBJECTIVES,
+    Progress,
+    TrainConfig,
+    TrainResult,
+    recommended_parallel_episodes,
+)
 from sim.batch import shutdown_workers
 from sim.params import RobotParams
 
@@ -152,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--algorithm",
         choices=ALGORITHMS,
-        default="actor-critic",
-        help="learner (default actor-critic)",
+        default="actor-critic-factored",
+        help="learner (default actor-critic-factored; actor-critic is the paper's joint form)",
     )
     train.add_argument(
         "--trials",
@@ -187,9 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--parallel",
         type=positive_int,
-        default=1,
         metavar="B",
-        help="episodes run in lockstep (default 1: the paper's sequential trials)",
+        help="episodes run in lockstep (default 8 for up to 4 working segments, 1024 beyond; "
+        "1 is the paper's sequential trials, Q-learning's default)",
     )
     train.add_argument(
         "--temperature",
@@ -373,7 +380,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         objective=args.objective,
         temperature=args.temperature,
-        parallel_episodes=args.parallel,
+        parallel_episodes=args.parallel
+        if args.parallel is not None
+        else (1 if q_learning else recommended_parallel_episodes(len(mdp.working))),
     )
     if q_learning:  # refuse before the outcome tables are computed
         check_memory_budget(mdp, args.memory_budget)

@@ -184,6 +184,27 @@ def _base_meta(mdp: GaitMDP, kind: str) -> dict[str, Any]:
     }
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it, then putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def _write(path: Path, mdp: GaitMDP, meta: dict[str, Any], arrays: dict[str, AnyArray]) -> Path:
     arrays["greedy_cycle"] = np.asarray(meta["greedy_cycle"], dtype=np.int64)
     arrays["greedy_path"] = np.asarray(meta["greedy_path"], dtype=np.int64)
@@ -197,8 +218,10 @@ def _write(path: Path, mdp: GaitMDP, meta: dict[str, Any], arrays: dict[str, Any
         with os.fdopen(fd, "wb") as handle:
             np.savez_compressed(handle, allow_pickle=False, **members)
             handle.flush()
+            os.fchmod(handle.fileno(), 0o666 & ~_umask())  # mkstemp makes it 0600
             os.fsync(handle.fileno())
         os.replace(tmp_name, path)
+        _fsync_directory(path.parent)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise

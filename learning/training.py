@@ -24,6 +24,19 @@ Progress = Callable[[int], None]
 RHO_EVERY_TRIALS = 100
 
 
+def recommended_parallel_episodes(working_segments: int) -> int:
+    """The lockstep width (episodes run side by side) that suits ``working_segments``.
+
+    Up to four working segments the tables are small and 8 episodes side by side learn as well as
+    the paper's sequential trials (``bench/learning.py``); from five on, one step of a learner
+    costs mostly numpy call overhead, so a wide lockstep (1024) is what makes the paper's
+    six-segment budget finish in under a minute instead of many.
+    """
+    if working_segments < 1:
+        raise ValueError(f"working_segments must be at least 1, got {working_segments}")
+    return 8 if working_segments <= 4 else 1024
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Hyper-parameters of one training run (the paper's names: alpha, gamma)."""

@@ -113,14 +113,20 @@ def test_train_memory_budget_applies(capsys):
     assert status == 2 and "373,248 bytes" in err and "100,000 bytes" in err
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("learning.train") is None,
-    reason="learning.train (the Actor-Critic dispatch) is not there yet",
-)
-def test_train_actor_critic_goes_through_learning_train(capsys):
+def test_train_defaults_to_the_factored_actor_critic_in_lockstep(capsys):
     payload = run_json(capsys, ["train", "--segments", "3", "--trials", "30", "--steps", "10"])
-    assert payload["algorithm"] == "actor-critic"
+    assert payload["algorithm"] == "actor-critic-factored"
     assert payload["config"]["alpha"] == 0.6 and payload["config"]["gamma"] == 0.9
+    assert payload["config"]["parallel_episodes"] == 8
+
+
+def test_train_parallel_defaults(capsys):
+    q = run_json(capsys, QUICK_TRAIN)
+    assert q["config"]["parallel_episodes"] == 1  # the paper's sequential trials
+    chosen = run_json(
+        capsys, ["train", "--segments", "3", "--trials", "8", "--steps", "5", "--parallel", "2"]
+    )
+    assert chosen["config"]["parallel_episodes"] == 2
 
 
 def test_train_dispatches_other_learners_to_learning_train(capsys, monkeypatch):

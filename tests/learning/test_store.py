@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -240,3 +241,12 @@ def test_a_failed_write_leaves_the_old_file(saved, three, result, monkeypatch):
     assert saved.read_bytes() == before
     assert [p.name for p in saved.parent.iterdir()] == [saved.name]
     assert zipfile.is_zipfile(saved)
+
+
+def test_a_saved_file_follows_the_umask(three, result, tmp_path):
+    old = os.umask(0o027)
+    try:
+        path = save_result(tmp_path / "g.npz", three, result)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o640  # not mkstemp's 0600
