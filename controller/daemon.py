@@ -1,0 +1,206 @@
+"""``wormd``: the daemon that runs the robot.
+
+    wormd [--config FILE] [--sim | --port DEVICE] [--socket PATH] [--state-dir DIR]
+
+Start-up, in this order, so that nothing touches the servos before the daemon knows it is the
+only one and its config is sound:
+
+1. the config (``controller.config``; a bad one: one line on stderr, exit status 2);
+2. logging (``controller.logs``: JSON lines with journald priorities, readable on a terminal);
+3. the socket (``controller.server``): a second daemon on the same socket stops here, exit 1;
+4. the bus: the serial port, or the in-process simulated robot for ``sim://`` ports (built from
+   the ``robot`` and ``sim`` sections of the config);
+5. the runtime (``controller.runtime``): torque on, every servo read, then the control loop;
+   READY=1 to systemd once the loop has run its first cycle.
+
+SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
+``safety.on_shutdown`` (hold: torque stays on and the gripping segments keep gripping; relax:
+torque off), the socket is removed, exit 0. A dead serial port ends the daemon with exit 1 (and
+systemd restarts it).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from controller.bus import Bus
+from controller.cliutil import EXIT_USAGE, OneLineParser
+from controller.config import Config, load_config, with_overrides
+from controller.errors import ConfigError, WormdError
+from controller.logs import configure_logging
+from controller.paths import default_socket_path
+from controller.runtime import Runtime, RuntimeSettings
+from controller.sdnotify import Notifier
+from controller.server import CommandError, ControlServer
+from controller.transport import SerialOptions, SerialTransport
+
+log = structlog.get_logger("wormd")
+
+VERSION = "0.1.0"
+EXIT_FAILURE = 1
+
+
+def parse_args(argv: list[str] | None) -> Any:
+    parser = OneLineParser(
+        prog="wormd", description="The onboard runtime of the peristaltic crawling robot."
+    )
+    parser.add_argument("--config", metavar="FILE", help="YAML config (default: built-in)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--sim", action="store_true", help="drive the in-process simulated robot")
+    where.add_argument("--port", metavar="DEVICE", help="serial device of the RS485 adapter")
+    parser.add_argument("--socket", metavar="PATH", help="the command socket's path")
+    parser.add_argument("--state-dir", metavar="DIR", help="where learned gaits are kept")
+    parser.add_argument("--version", action="version", version=f"wormd {VERSION}")
+    return parser.parse_args(argv)
+
+
+def socket_path(config: Config) -> Path:
+    return Path(config.socket.path) if config.socket.path else default_socket_path()
+
+
+def build_sim_robot(config: Config) -> tuple[Any, bool]:
+    """The simulated robot behind a ``sim://NAME`` port, registered under NAME for the bus.
+
+    If a robot is registered under NAME already (a test's or a harness's), that one is used.
+    Returns the robot and whether it was made here.
+    """
+    from sim.protocol_sim import get_robot, is_registered, parse_url, register_robot  # noqa: PLC0415
+    from sim.robot import SimRobot  # noqa: PLC0415
+
+    url = parse_url(config.bus.port)
+    if is_registered(url.name):  # a test or a harness put its own robot there
+        return get_robot(url.name), False
+    robot = SimRobot(
+        RuntimeSettings.world_params(config),
+        servo_ids=[list(ids) for ids in config.robot.ids_by_segment()],
+        seed=config.sim.seed,
+        wire_time=config.sim.wire_time,
+        baud=config.bus.baud,
+        echo=config.bus.echo,
+    )
+    if config.sim.faults:
+        from sim.faults import load_scenario  # noqa: PLC0415
+
+        for fault in load_scenario(config.sim.faults):
+            robot.inject(fault)
+    register_robot(url.name, robot)
+    return robot, True
+
+
+async def run(config: Config, notifier: Notifier | None = None) -> int:
+    """Run the daemon until SIGTERM/SIGINT; returns the exit status."""
+    notifier = notifier if notifier is not None else Notifier.from_environment()
+    loop = asyncio.get_running_loop()
+    runtime: Runtime | None = None
+
+    async def handle(cmd: str, args: dict[str, Any]) -> Any:
+        if runtime is None:
+            raise CommandError("refused", "wormd is starting; try again in a moment")
+        return await runtime.handle(cmd, args)
+
+    path = socket_path(config)
+    server = ControlServer(
+        path,
+        handle,
+        Runtime.COMMANDS,
+        hello=lambda: {
+            "daemon": "wormd",
+            "daemon_version": VERSION,
+            "pid": os.getpid(),
+            "state": runtime.state.value if runtime is not None else "starting",
+            "segments": config.robot.segments,
+            "sim": config.bus.is_sim,
+        },
+        mode=config.socket.mode,
+        max_clients=config.socket.max_clients,
+        watch_queue_lines=config.socket.watch_queue_lines,
+    )
+    await server.start()
+    transport = None
+    made_robot = False
+    try:
+        sim_robot = None
+        port = config.bus.port
+        if config.bus.is_sim:
+            sim_robot, made_robot = build_sim_robot(config)
+        transport = SerialTransport.open(
+            port,
+            SerialOptions(
+                baud=config.bus.baud, rs485=config.bus.rs485, low_latency=config.bus.low_latency
+            ),
+        )
+        bus = Bus(transport, config.bus.bus_config())
+        runtime = Runtime(
+            RuntimeSettings.from_config(config),
+            bus,
+            notifier=notifier,
+            publish=server.publish,
+            sim_robot=sim_robot,
+        )
+        await runtime.start()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, runtime.request_shutdown)
+        loop_task = asyncio.create_task(runtime.run(), name="control-loop")
+        ready = asyncio.create_task(runtime.ready.wait())
+        await asyncio.wait({loop_task, ready}, return_when=asyncio.FIRST_COMPLETED)
+        if runtime.ready.is_set():
+            notifier.ready(f"walking ready: {config.robot.segments} segments on {port}")
+            log.info(
+                "ready",
+                port=port,
+                socket=str(path),
+                period_s=round(runtime.period_s, 4),
+                segments=config.robot.segments,
+            )
+        ready.cancel()
+        await loop_task  # until request_shutdown; a dead port raises out of it
+        notifier.stopping()
+        await runtime.shutdown()
+        return 0
+    finally:
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(signum)
+        await server.close()
+        if transport is not None:
+            transport.close()
+        if made_robot:
+            from sim.protocol_sim import parse_url, unregister  # noqa: PLC0415
+
+            with contextlib.suppress(Exception):
+                unregister(parse_url(config.bus.port).name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        config = with_overrides(
+            load_config(args.config),
+            port=args.port,
+            sim=args.sim,
+            socket_path=args.socket,
+            state_dir=args.state_dir,
+        )
+    except ConfigError as exc:
+        print(f"wormd: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    configure_logging(config.logging.level, config.logging.format)
+    try:
+        return asyncio.run(run(config))
+    except WormdError as exc:
+        log.error("fatal", error=str(exc))
+        print(f"wormd: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

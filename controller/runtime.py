@@ -1,0 +1,665 @@
+"""The runtime: the fixed-rate control loop, the robot's state machine and the socket commands.
+
+Every cycle (``loop.period_s``): one long packet with the goal of every driven servo, then one
+read per servo per the read plan (every ``full_read_every`` cycles one servo, round robin, is read
+whole for its temperature and voltage); the segments' angles, currents and grips are updated from
+the replies, the odometer integrates the measured motion, and the gait executor chooses the next
+goals. A cycle that ends after the next deadline is an overrun: the loop skips ahead by whole
+periods rather than bursting to catch up. The watchdog is pinged only from here, and only while
+the loop keeps its deadlines, so a stalled loop stops the pings and systemd restarts the daemon.
+
+States: ``idle`` (torque on, holding the angles it has), ``walking`` (a gait), ``holding``
+(stopped after finishing a step: the segments that grip keep gripping), ``estop`` (torque off on
+every servo), ``immobile`` (fewer than three working segments), ``relearning`` (reserved for the
+fault-tolerance work: walking is paused while a new gait is learned).
+
+Commands (the socket API; see ``controller.wormctl`` for their arguments) are served between
+cycles; none of them waits on the bus except ``estop``, which sends torque off at once (it waits
+only for the transaction on the line to finish, a few milliseconds).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import enum
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import structlog
+
+from controller import protocol as proto
+from controller.bus import Bus, ReadPlan
+from controller.config import Config
+from controller.gait import StepExecutor, StepSettings, builtin_gaits
+from controller.odometry import Odometer
+from controller.sdnotify import Notifier
+from controller.segments import ServoMap, make_segments
+from controller.server import CommandError
+from sim.gaits import Gait
+from sim.kinematics import contact_angle_deg
+from sim.params import RobotParams
+
+log = structlog.get_logger(__name__)
+
+#: Fewer working segments than this cannot crawl by peristalsis.
+MIN_WORKING_SEGMENTS = 3
+#: The angle the segments rest at (long and thin, clear of the walls).
+REST_DEG = 0.0
+#: How many cycle times the statistics keep (p50/p99 over the last this many cycles).
+STATS_WINDOW = 2000
+#: The watchdog is not pinged while the loop's last this many cycles all overran.
+WATCHDOG_OVERRUN_STREAK = 3
+
+
+class State(enum.StrEnum):
+    IDLE = "idle"
+    WALKING = "walking"
+    HOLDING = "holding"
+    RELEARNING = "relearning"
+    IMMOBILE = "immobile"
+    ESTOP = "estop"
+
+
+def _percentile(values: collections.deque[float], q: float) -> float:
+    if not values:
+        return 0.0
+    ordered = sorted(values)
+    index = min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))
+    return ordered[index]
+
+
+@dataclass
+class LoopStats:
+    """Cycle durations, start jitter, overruns and CPU time of the control loop."""
+
+    period_s: float
+    cycles: int = 0
+    overruns: int = 0
+    skipped_periods: int = 0
+    step_timeouts: int = 0
+    durations_s: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=STATS_WINDOW)
+    )
+    jitters_s: collections.deque[float] = field(
+        default_factory=lambda: collections.deque(maxlen=STATS_WINDOW)
+    )
+    cpu_s: float = 0.0
+    overrun_streak: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "period_s": round(self.period_s, 6),
+            "cycles": self.cycles,
+            "cycle_p50_ms": round(1000 * _percentile(self.durations_s, 0.50), 3),
+            "cycle_p99_ms": round(1000 * _percentile(self.durations_s, 0.99), 3),
+            "jitter_p50_ms": round(1000 * _percentile(self.jitters_s, 0.50), 3),
+            "jitter_p99_ms": round(1000 * _percentile(self.jitters_s, 0.99), 3),
+            "overruns": self.overruns,
+            "skipped_periods": self.skipped_periods,
+            "cpu_ms_per_cycle": round(1000 * self.cpu_s / self.cycles, 3) if self.cycles else 0.0,
+            "step_timeouts": self.step_timeouts,
+        }
+
+
+@dataclass(frozen=True)
+class RuntimeSettings:
+    """What the runtime needs from the config, in one flat record: build it with ``from_config``
+    (the config's dataclasses hold every default; this record holds none of its own)."""
+
+    params: RobotParams  # the onboard model: geometry, servo spec, the nominal course
+    servo_map: ServoMap
+    period_s: float | None  # None: from the read plan's wire time
+    period_margin: float
+    min_period_s: float
+    read_fields: tuple[str, ...]
+    full_read_every: int
+    summary_interval_s: float
+    grip_threshold_ma: float
+    release_current_ma: float
+    confirm_cycles: int
+    search_rate_deg_per_s: float
+    default_gait: str
+    step_timeout_s: float
+    tolerance_deg: float
+    on_shutdown: str
+    telemetry_hz: float
+
+    @staticmethod
+    def model_params(config: Config) -> RobotParams:
+        """The onboard kinematic model: the robot's geometry on the course the gaits are for."""
+        return RobotParams(
+            n_segments=config.robot.segments,
+            geometry=config.robot.geometry,
+            course=config.model.course,
+        )
+
+    @staticmethod
+    def world_params(config: Config) -> RobotParams:
+        """The simulated world (``sim`` section): the same robot on the simulator's course."""
+        return RobotParams(
+            n_segments=config.robot.segments,
+            geometry=config.robot.geometry,
+            course=config.sim.course,
+        )
+
+    @classmethod
+    def from_config(cls, config: Config) -> RuntimeSettings:
+        robot = config.robot
+        servo_map = ServoMap.build(
+            robot.ids_by_segment(),
+            robot.signs,
+            {sid: robot.sign_of(sid) for sid in robot.all_servo_ids()},
+            {sid: robot.offset_of(sid) for sid in robot.all_servo_ids()},
+        )
+        return cls(
+            params=cls.model_params(config),
+            servo_map=servo_map,
+            period_s=config.loop.period_s,
+            period_margin=config.loop.period_margin,
+            min_period_s=config.loop.min_period_s,
+            read_fields=tuple(config.loop.read_fields),
+            full_read_every=config.loop.full_read_every,
+            summary_interval_s=config.loop.summary_interval_s,
+            grip_threshold_ma=config.grip.current_threshold_ma,
+            release_current_ma=config.grip.release_current_ma,
+            confirm_cycles=config.grip.confirm_cycles,
+            search_rate_deg_per_s=config.grip.search_rate_deg_per_s,
+            default_gait=config.gait.default,
+            step_timeout_s=config.gait.step_timeout_s,
+            tolerance_deg=config.gait.arrive_tolerance_deg,
+            on_shutdown=config.safety.on_shutdown,
+            telemetry_hz=config.socket.telemetry_hz,
+        )
+
+
+class Runtime:
+    """Owns the robot through the bus; ``handle`` serves the socket commands."""
+
+    def __init__(
+        self,
+        settings: RuntimeSettings,
+        bus: Bus,
+        *,
+        notifier: Notifier | None = None,
+        publish: Callable[[dict[str, Any]], None] | None = None,
+        sim_robot: Any = None,
+        gaits: Mapping[str, Gait] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.bus = bus
+        self.notifier = notifier
+        self.publish = publish
+        self.sim_robot = sim_robot
+        self.servo_map = settings.servo_map
+        n = self.servo_map.n_segments
+        self.n_segments = n
+        self.segments = make_segments(
+            self.servo_map,
+            settings.grip_threshold_ma,
+            settings.release_current_ma,
+            settings.confirm_cycles,
+        )
+        self._reading_of = {s.servo_id: s for seg in self.segments for s in seg.servos}
+        self.plan = ReadPlan(self.servo_map.all_ids, fields=settings.read_fields)
+        self.full_plan = ReadPlan(self.servo_map.all_ids, fields=None)
+        wire_s = self.plan.wire_time_s(bus.config)
+        self.wire_time_s = wire_s
+        self.period_s = (
+            settings.period_s
+            if settings.period_s is not None
+            else max(settings.min_period_s, wire_s * (1.0 + settings.period_margin))
+        )
+        self.stats = LoopStats(self.period_s)
+        geometry = settings.params.geometry
+        nominal = float(contact_angle_deg(settings.params.course.wall_width_mm, geometry))
+        self.executor = StepExecutor(
+            StepSettings(
+                nominal_contact_deg=nominal if math.isfinite(nominal) else geometry.max_angle_deg,
+                max_angle_deg=geometry.max_angle_deg,
+                min_angle_deg=geometry.min_angle_deg,
+                tolerance_deg=settings.tolerance_deg,
+                search_rate_deg_per_s=settings.search_rate_deg_per_s,
+                step_timeout_s=settings.step_timeout_s,
+            ),
+            n,
+            active=tuple(range(n)),
+        )
+        self.odometer = Odometer(settings.params)
+        self.gaits: dict[str, Gait] = dict(gaits or builtin_gaits(n))
+        self.state = State.IDLE
+        self.reason: str | None = None
+        self.working: tuple[int, ...] = tuple(range(n))
+        self.gait: Gait | None = None
+        self.gait_name: str | None = None
+        self.step_index = 0
+        self.steps_done = 0
+        self.steps_left: int | None = None
+        self._stop_after_step = False
+        self._walk_steps_started = 0
+        self.torque_on = False
+        self.goal_angles: list[float] | None = None  # None: nothing commanded yet
+        self._relaxing = False
+        self._stopping = asyncio.Event()
+        self._full_cursor = 0
+        self._started_s = 0.0
+        self._walk_started: tuple[float, float] | None = None  # (time, odometry) of walk start
+        self._last_telemetry_s = -math.inf
+        self._last_summary_s = 0.0
+        self._summary_cycles = 0
+        self._last_ping_s = -math.inf
+        self.ready = asyncio.Event()
+
+    # ------------------------------------------------------------------------- lifecycle
+
+    async def start(self) -> None:
+        """Torque on, read every servo whole, and hold the angles the robot has."""
+        ids = self.servo_map.all_ids
+        await self.bus.write_register(ids, "torque_enable", int(proto.TorqueMode.ON))
+        self.torque_on = True
+        result = await self.bus.cycle(self.full_plan)
+        for sid, values in result.readings.items():
+            self._reading_of[sid].update(values, int(result.status.get(sid, 0)))
+        for segment in self.segments:
+            segment.refresh(self.servo_map)
+        missing = [sid for sid, values in result.readings.items() if values is None]
+        if len(missing) == len(ids):
+            log.error("no_servo_answers", servos=len(ids))
+        elif missing:
+            log.warning("servos_silent_at_start", servos=missing)
+        self.goal_angles = [
+            REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments
+        ]
+        self._started_s = asyncio.get_running_loop().time()
+
+    def request_shutdown(self) -> None:
+        self._stopping.set()
+
+    async def run(self) -> None:
+        """The control loop, until ``request_shutdown``."""
+        loop = asyncio.get_running_loop()
+        period = self.period_s
+        next_s = loop.time()
+        self._last_summary_s = next_s
+        while not self._stopping.is_set():
+            delay = next_s - loop.time()
+            if delay > 0:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stopping.wait(), delay)
+                if self._stopping.is_set():
+                    break
+            started = loop.time()
+            cpu0 = time.thread_time()
+            await self._cycle(started)
+            ended = loop.time()
+            stats = self.stats
+            stats.cycles += 1
+            stats.cpu_s += time.thread_time() - cpu0
+            stats.durations_s.append(ended - started)
+            stats.jitters_s.append(max(0.0, started - next_s))
+            next_s += period
+            if ended > next_s:
+                skipped = math.floor((ended - next_s) / period) + 1
+                stats.overruns += 1
+                stats.skipped_periods += skipped
+                stats.overrun_streak += 1
+                next_s += skipped * period
+            else:
+                stats.overrun_streak = 0
+            self._after_cycle(ended)
+            if not self.ready.is_set():
+                self.ready.set()
+
+    def _after_cycle(self, now_s: float) -> None:
+        notifier = self.notifier
+        if notifier is not None and notifier.watchdog_interval_s is not None:
+            healthy = self.stats.overrun_streak < WATCHDOG_OVERRUN_STREAK
+            if healthy and now_s - self._last_ping_s >= notifier.watchdog_interval_s:
+                notifier.watchdog()
+                self._last_ping_s = now_s
+        hz = self.settings.telemetry_hz
+        if self.publish is not None and hz > 0 and now_s - self._last_telemetry_s >= 1.0 / hz:
+            self._last_telemetry_s = now_s
+            self.publish(self.telemetry())
+        self._summary_cycles += 1
+        if now_s - self._last_summary_s >= self.settings.summary_interval_s:
+            loop_stats = self.stats.as_dict()
+            log.info(
+                "loop",
+                state=self.state.value,
+                cycles=self._summary_cycles,
+                step=self.steps_done,
+                odometry_mm=round(self.odometer.distance_mm, 1),
+                cycle_p99_ms=loop_stats["cycle_p99_ms"],
+                overruns=loop_stats["overruns"],
+                timeouts=self.bus.counters.timeouts,
+            )
+            if notifier is not None:
+                notifier.status(
+                    f"{self.state.value}, {self.odometer.distance_mm:.0f} mm, "
+                    f"cycle p99 {loop_stats['cycle_p99_ms']:.1f} ms"
+                )
+            self._last_summary_s = now_s
+            self._summary_cycles = 0
+
+    async def _cycle(self, now_s: float) -> None:
+        goals = None
+        if self.torque_on and self.goal_angles is not None:
+            goals = self.servo_map.goals_deg(self.goal_angles, self.working)
+        result = await self.bus.cycle(self.plan, goals)
+        for sid, values in result.readings.items():
+            self._reading_of[sid].update(values, int(result.status.get(sid, 0)))
+        every = self.settings.full_read_every
+        if every > 0 and self.stats.cycles % every == 0:
+            ids = self.servo_map.all_ids
+            sid = ids[self._full_cursor % len(ids)]
+            self._full_cursor += 1
+            values, flags = await self.bus.read(sid, self.full_plan)
+            if values is not None:
+                self._reading_of[sid].update(values, int(flags))
+        for segment in self.segments:
+            segment.refresh(self.servo_map)
+        angles = [seg.angle_deg for seg in self.segments]
+        grips = [seg.gripping for seg in self.segments]
+        self.odometer.update(angles, [seg.current_ma for seg in self.segments], grips)
+        self._advance(now_s, angles, grips)
+
+    def _advance(self, now_s: float, angles: list[float], grips: list[bool]) -> None:
+        """The state machine's per-cycle work: steps of the gait, or relaxing."""
+        executor = self.executor
+        if self.state is State.WALKING and self.gait is not None:
+            if executor.done:
+                if executor.timed_out:
+                    self.stats.step_timeouts += 1
+                    log.warning("step_timeout", step=self.steps_done, phases=executor.phases)
+                    executor.timed_out = False
+                finished = self._walk_steps_started > 0
+                if finished:
+                    self.steps_done += 1
+                    if self.steps_left is not None:
+                        self.steps_left -= 1
+                if self._stop_after_step or (self.steps_left is not None and self.steps_left <= 0):
+                    self._enter_holding()
+                    return
+                targets = self.gait.steps[self.step_index % len(self.gait.steps)]
+                self.step_index = (self.step_index + 1) % len(self.gait.steps)
+                executor.start(targets, now_s, angles, grips)
+                self._walk_steps_started += 1
+            self.goal_angles = executor.update(now_s, angles, grips)
+        elif self._relaxing:
+            executor.update(now_s, angles, grips)
+            if executor.done:
+                self._relaxing = False
+                log.info("relaxed")
+
+    def _enter_holding(self) -> None:
+        self.state = State.HOLDING
+        self._stop_after_step = False
+        self.steps_left = None
+        log.info("holding", steps=self.steps_done, odometry_mm=round(self.odometer.distance_mm, 1))
+
+    async def shutdown(self) -> None:
+        """The safe stop at SIGTERM: hold by gripping (torque stays on) or relax, per config."""
+        if self.settings.on_shutdown == "relax" or self.state is State.ESTOP:
+            await self._torque_off()
+        # "hold": the servos keep their last goals with torque on; the robot stays gripping.
+        log.info("shutdown", mode=self.settings.on_shutdown, state=self.state.value)
+
+    async def _torque_off(self) -> None:
+        await self.bus.write_register(
+            self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.OFF)
+        )
+        self.torque_on = False
+
+    async def _torque_on(self) -> None:
+        # hold where the servos are now, so that torque on does not jump
+        self.goal_angles = [
+            REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments
+        ]
+        await self.bus.write_goals(self.servo_map.goals_deg(self.goal_angles, self.working))
+        await self.bus.write_register(
+            self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.ON)
+        )
+        self.torque_on = True
+
+    # ------------------------------------------------------------------------- commands
+
+    COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault")
+
+    async def handle(self, cmd: str, args: dict[str, Any]) -> Any:
+        handler = getattr(self, f"_cmd_{cmd}", None)
+        if handler is None:
+            raise CommandError("unknown_command", f"unknown command {cmd!r}")
+        result: Any = await handler(args)
+        return result
+
+    @staticmethod
+    def _check_args(args: Mapping[str, Any], allowed: Mapping[str, tuple[type, ...]]) -> None:
+        for key, value in args.items():
+            if key not in allowed:
+                known = ", ".join(allowed) or "none"
+                raise CommandError("bad_args", f"unknown argument {key!r} (arguments: {known})")
+            types = allowed[key]
+            if value is not None and (
+                not isinstance(value, types) or (isinstance(value, bool) and bool not in types)
+            ):
+                names = " or ".join(t.__name__ for t in types)
+                raise CommandError("bad_args", f"argument {key!r} must be {names}, got {value!r}")
+
+    async def _cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {})
+        return self.status()
+
+    async def _cmd_gaits(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {})
+        return {
+            "default": self.settings.default_gait,
+            "gaits": [
+                {"name": name, "steps": [list(step) for step in gait.steps]}
+                for name, gait in self.gaits.items()
+            ],
+        }
+
+    async def _cmd_walk(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {"gait": (str,), "steps": (int,)})
+        if self.state is State.IMMOBILE:
+            raise CommandError("refused", f"the robot is immobile: {self.reason}")
+        if self.state is State.RELEARNING:
+            raise CommandError("refused", "a new gait is being learned; walk when it is done")
+        name = args.get("gait") or self.gait_name or self.settings.default_gait
+        gait = self.gaits.get(name)
+        if gait is None:
+            known = ", ".join(sorted(self.gaits))
+            raise CommandError("bad_args", f"unknown gait {name!r} (gaits: {known})")
+        steps = args.get("steps")
+        if steps is not None and steps < 1:
+            raise CommandError("bad_args", f"steps must be at least 1, got {steps}")
+        if not self.torque_on:
+            await self._torque_on()
+        if self.state is not State.WALKING or name != self.gait_name:
+            self.gait = gait
+            if name != self.gait_name:
+                self.step_index = 0
+            self.gait_name = name
+            self.executor.done = True
+            self._walk_steps_started = 0
+            self._walk_started = (asyncio.get_running_loop().time(), self.odometer.distance_mm)
+        self._relaxing = False
+        self._stop_after_step = False
+        self.steps_left = steps
+        self.state = State.WALKING
+        log.info("walk", gait=name, steps=steps)
+        return {"state": self.state.value, "gait": name, "steps": steps}
+
+    async def _cmd_stop(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {})
+        if self.state is State.WALKING:
+            self._stop_after_step = True
+            return {"state": "stopping", "detail": "finishing the step, then holding"}
+        return {"state": self.state.value}
+
+    async def _cmd_estop(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {})
+        await self._torque_off()
+        if self.state is not State.IMMOBILE:
+            self.state = State.ESTOP
+        self._relaxing = False
+        self._stop_after_step = False
+        self.executor.done = True
+        log.warning("estop", servos=len(self.servo_map.all_ids))
+        return {"state": self.state.value, "torque": "off"}
+
+    async def _cmd_relax(self, args: dict[str, Any]) -> dict[str, Any]:
+        self._check_args(args, {})
+        if not self.torque_on:
+            await self._torque_on()
+        angles = [seg.angle_deg for seg in self.segments]
+        grips = [False] * self.n_segments
+        now = asyncio.get_running_loop().time()
+        self.executor.start([REST_DEG] * self.n_segments, now, angles, grips)
+        self.goal_angles = [REST_DEG] * self.n_segments
+        self._relaxing = True
+        if self.state is not State.IMMOBILE:
+            self.state = State.IDLE
+        self._stop_after_step = False
+        return {"state": self.state.value, "detail": f"moving every segment to {REST_DEG} deg"}
+
+    async def _cmd_learn(self, args: dict[str, Any]) -> dict[str, Any]:
+        raise CommandError("refused", "online relearning is not available in this version of wormd")
+
+    async def _cmd_fault(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Inject or clear a simulated fault (the simulator only; see ``sim.faults``)."""
+        if self.sim_robot is None:
+            raise CommandError(
+                "not_sim", "fault injection works only on the simulated robot (bus.port sim://)"
+            )
+        from sim.faults import PARAMETER_OF, Fault, FaultKind  # noqa: PLC0415 - sim only
+
+        parameters = sorted({name for name in PARAMETER_OF.values() if name is not None})
+        allowed: dict[str, tuple[type, ...]] = {
+            "action": (str,),
+            "servo": (int,),
+            "segment": (int,),
+            "kind": (str,),
+            "duration_s": (int, float),
+        }
+        allowed |= dict.fromkeys(parameters, (int, float))
+        self._check_args(args, allowed)
+        action = args.get("action")
+        servo, segment = args.get("servo"), args.get("segment")
+        if action == "clear":
+            try:
+                count = self.sim_robot.clear(servo_id=servo, segment=segment)
+            except ValueError as exc:
+                raise CommandError("bad_args", str(exc)) from None
+            log.info("faults_cleared", servo=servo, segment=segment, count=count)
+            return {"cleared": count}
+        if action != "inject":
+            raise CommandError("bad_args", f"action must be 'inject' or 'clear', got {action!r}")
+        try:
+            kind = FaultKind(str(args.get("kind")))
+        except ValueError:
+            known = ", ".join(k.value for k in FaultKind)
+            raise CommandError(
+                "bad_args", f"unknown fault kind {args.get('kind')!r} (kinds: {known})"
+            ) from None
+        wanted = PARAMETER_OF[kind]
+        given = [name for name in parameters if name in args]
+        if [name for name in given if name != wanted]:
+            raise CommandError(
+                "bad_args",
+                f"a {kind.value} fault takes {wanted or 'no parameter'}, got {', '.join(given)}",
+            )
+        try:
+            fault = Fault(
+                kind=kind,
+                servo=servo,
+                segment=segment,
+                value=None if wanted is None else args.get(wanted),
+            )
+            self.sim_robot.inject(fault)
+        except ValueError as exc:
+            raise CommandError("bad_args", str(exc)) from None
+        duration = args.get("duration_s")
+        if duration is not None:
+            if not duration > 0:
+                raise CommandError("bad_args", f"duration_s must be > 0, got {duration}")
+            robot = self.sim_robot
+            asyncio.get_running_loop().call_later(
+                float(duration),
+                lambda: robot.clear(servo_id=fault.servo, segment=fault.segment),
+            )
+        log.warning("fault_injected", fault=fault.describe(), duration_s=duration)
+        return {"injected": fault.describe(), "duration_s": duration}
+
+    # ------------------------------------------------------------------------- reports
+
+    def speed_mm_per_s(self) -> float | None:
+        if self._walk_started is None or self.state is not State.WALKING:
+            return None
+        started_s, started_mm = self._walk_started
+        elapsed = asyncio.get_running_loop().time() - started_s
+        return (self.odometer.distance_mm - started_mm) / elapsed if elapsed > 0 else None
+
+    def status(self) -> dict[str, Any]:
+        segments = []
+        for seg in self.segments:
+            segments.append(
+                {
+                    "index": seg.index,
+                    "health": "ok",
+                    "reason": None,
+                    "gripping": seg.gripping,
+                    "angle_deg": None if math.isnan(seg.angle_deg) else round(seg.angle_deg, 2),
+                    "current_ma": None if math.isnan(seg.current_ma) else round(seg.current_ma, 0),
+                    "servos": [s.as_dict() for s in seg.servos],
+                }
+            )
+        counters = self.bus.counters.as_dict()
+        sim = None
+        if self.sim_robot is not None:
+            sim = {"true_position_mm": round(self.sim_robot.true_position_mm, 2)}
+        return {
+            "state": self.state.value,
+            "reason": self.reason,
+            "segments": segments,
+            "working_segments": list(self.working),
+            "gait": None
+            if self.gait_name is None
+            else {
+                "name": self.gait_name,
+                "step": self.steps_done,
+                "phase": self.step_index,
+                "segment_phases": self.executor.phases,
+            },
+            "torque": "on" if self.torque_on else "off",
+            "odometry_mm": round(self.odometer.distance_mm, 2),
+            "speed_mm_per_s": self.speed_mm_per_s(),
+            "sim": sim,
+            "loop": self.stats.as_dict() | {"wire_time_s": round(self.wire_time_s, 6)},
+            "bus": counters,
+        }
+
+    def telemetry(self) -> dict[str, Any]:
+        event: dict[str, Any] = {
+            "event": "telemetry",
+            "t_s": round(asyncio.get_running_loop().time() - self._started_s, 3),
+            "state": self.state.value,
+            "step": self.steps_done,
+            "gait": self.gait_name,
+            "odometry_mm": round(self.odometer.distance_mm, 2),
+            "speed_mm_per_s": self.speed_mm_per_s(),
+            "angles_deg": [
+                None if math.isnan(s.angle_deg) else round(s.angle_deg, 1) for s in self.segments
+            ],
+            "gripping": [s.gripping for s in self.segments],
+            "cycle_p99_ms": self.stats.as_dict()["cycle_p99_ms"],
+            "overruns": self.stats.overruns,
+        }
+        if self.sim_robot is not None:
+            event["true_position_mm"] = round(self.sim_robot.true_position_mm, 2)
+        return event

@@ -1,0 +1,84 @@
+# wormd on the in-process simulator: every key with its default (the same as no config at all).
+#
+#   wormd --config deploy/wormd-sim.yaml
+#
+# Copy it and change what you need; a key left out takes the default shown here. Unknown keys,
+# wrong types and values out of range are errors naming the key. Units are in the key names.
+
+robot:
+  segments: 6                   # 3..31 segments of 4 servos (peristalsis needs three)
+  servo_ids: null               # per segment, tail first, its 4 IDs; null: segment k has 4k+1..4k+4
+  signs: [1, -1, -1, 1]         # A joints +theta/2, C joints -theta/2, mirrored on the far side
+  calibration: {}               # per servo ID: {sign: +1/-1 (null: the default), offset_deg: 0.0}
+  geometry:
+    link_length_mm: 50.0        # L: links A-B and B-C
+    axis_offset_mm: 95.0        # r0: radial distance of joint B from the body axis at theta = 0
+    joint_length_mm: 30.0       # Ld: axial length of the joint between two segments
+    min_angle_deg: 0.0          # smallest mechanically possible exterior angle
+    max_angle_deg: 110.0        # largest mechanically possible exterior angle
+
+bus:
+  port: sim://wormd             # a device (/dev/ttyUSB0) or pyserial URL; sim://NAME: the simulator
+  baud: 115200                  # line speed (9600 .. 460800, as the servos' baud rate register)
+  return_delay_s: 0.0001        # the servos' reply delay
+  timeout_margin_s: 0.005       # adapter and scheduling latency on top of the computed wire time
+  retries: 2                    # extra attempts after a failed transaction (0..10)
+  echo: false                   # the adapter hears its own transmission (one-wire adapters)
+  plausibility_check: true      # treat impossible register values as a corrupted reply
+  rs485: false                  # kernel RS485 mode (TIOCSRS485) for adapters that need it
+  low_latency: true             # ASYNC_LOW_LATENCY on the tty
+
+loop:
+  period_s: null                # control period; null: a cycle's wire time x (1 + period_margin)
+  period_margin: 0.1            # slack on the wire time of a cycle when the period is computed
+  min_period_s: 0.01            # shortest computed period
+  read_fields: [present_position, present_current]  # present-block registers read every cycle
+  full_read_every: 10           # every Nth cycle one servo gets the whole present block; 0 disables
+  summary_interval_s: 1.0       # one log summary line per this many seconds
+
+grip:
+  current_threshold_ma: 250.0   # a segment grips when its servos' mean current passes this
+  release_current_ma: 180.0     # hysteresis: it stops gripping below this
+  search_rate_deg_per_s: 120.0  # how fast an expanding segment is driven out looking for the wall
+  confirm_cycles: 2             # consecutive cycles over the threshold before a grip counts
+
+gait:
+  default: two-motion           # the gait `wormctl walk` uses unless told
+  step_timeout_s: 2.0           # longest a step may take
+  arrive_tolerance_deg: 2.0     # a segment has arrived within this of its goal angle
+
+safety:
+  on_shutdown: hold             # what SIGTERM leaves the robot doing: hold or relax
+  failed_segment: torque_off    # a failed segment's servos: torque_off or brake
+
+socket:
+  path: null                    # the API's Unix socket; null: the daemon's default
+  mode: 0660                    # socket file permissions, octal (YAML reads 0660 as 432; or "0660")
+  max_clients: 64               # connections served at once
+  watch_queue_lines: 256        # a watcher that falls this many lines behind is dropped
+  telemetry_hz: 10.0            # telemetry lines per second to watchers
+
+logging:
+  level: info                   # debug, info, warning or error
+  format: auto                  # auto (console on a terminal, else JSON), json or console
+
+model:                          # the onboard kinematic model the gaits are made for
+  course:
+    wall_width_mm: 250.0        # the nominal wall: grips press as far beyond the wall they find
+    target_x_mm: 3000.0         #   as the gait's angles lie beyond this wall's contact angle
+    grip_friction: 0.5          # friction the model assumes for a gripping segment
+    rolling_drag_n: 0.25        # and for one that does not grip
+    narrowings: []              # sections of another width the model knows of
+
+sim:
+  course:
+    wall_width_mm: 250.0        # distance between the two walls
+    target_x_mm: 3000.0         # x of the target
+    grip_friction: 0.5          # friction of the retentive portion on the wall (O-ring; ABS 0.3)
+    rolling_drag_n: 0.25        # sliding resistance of a segment not pressing on the wall
+    narrowings: []              # [x_start_mm, x_end_mm, width_mm] sections of another width
+  seed: 0                       # seed of every random fault effect
+  wire_time: true               # replies take their real wire time at bus.baud
+  faults: null                  # a YAML fault scenario (sim.faults), relative to this file
+
+state_dir: null                 # learned gaits and other state; null: the daemon's default

@@ -1,0 +1,292 @@
+"""wormd end to end: the real daemon on the simulated robot, driven through its socket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from controller import daemon
+from controller.config import config_from_mapping
+from controller.protocol import TorqueMode
+from controller.runtime import Runtime
+from controller.sdnotify import Notifier
+from controller.server import AlreadyRunningError
+from controller.wormctl import Connection, request
+from sim.params import Course, RobotParams
+from sim.protocol_sim import register_robot, unregister
+from sim.robot import SimRobot
+
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture
+def short_dir():
+    path = Path(tempfile.mkdtemp(prefix="wd", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def make_config(short_dir: Path, name: str, **sections):
+    data: dict[str, dict[str, object]] = {
+        "bus": {"port": f"sim://{name}", "baud": 460_800},  # the test robots answer at once
+        "socket": {"path": str(short_dir / "wormd.sock")},
+        "loop": {"period_s": 0.03},
+        "logging": {"level": "warning", "format": "json"},
+    }
+    for key, value in sections.items():
+        data.setdefault(key, {}).update(value)
+    return config_from_mapping(data)
+
+
+@contextlib.asynccontextmanager
+async def running(config, robot: SimRobot | None = None, notifier: Notifier | None = None):
+    """The daemon in this event loop (its own task), on ``robot`` if given."""
+    name = config.bus.port.removeprefix("sim://")
+    if robot is not None:
+        register_robot(name, robot)
+    task = asyncio.create_task(daemon.run(config, notifier or Notifier(None)))
+    path = Path(config.socket.path)
+    try:
+        for _ in range(200):
+            if task.done():
+                task.result()  # raises what stopped it
+            if os.path.exists(path):  # noqa: ASYNC240 - a stat, no I/O worth a thread
+                reply = await request(path, "status")
+                if reply["ok"]:
+                    break
+            await asyncio.sleep(0.05)
+        yield path, task
+    finally:
+        if not task.done():
+            os.kill(os.getpid(), signal.SIGTERM)  # the daemon's handler: a safe stop
+            assert await asyncio.wait_for(task, 10) == 0
+        if robot is not None:
+            unregister(name)
+
+
+async def call(path: Path, cmd: str, **args):
+    reply = await request(path, cmd, args or None)
+    assert reply["ok"], reply
+    return reply["result"]
+
+
+async def walk_for(path: Path, seconds: float, **args):
+    await call(path, "walk", **args)
+    await asyncio.sleep(seconds)
+    return await call(path, "status")
+
+
+def robot_on(wall_mm: float = 250.0) -> SimRobot:
+    return SimRobot(RobotParams(course=Course(wall_width_mm=wall_mm)))
+
+
+async def test_walk_moves_toward_the_target_and_odometry_agrees(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-walk"), robot) as (path, _task):
+        before = robot.true_position_mm
+        status = await walk_for(path, 4.0)
+        assert status["state"] == "walking" and status["gait"]["name"] == "two-motion"
+        moved = robot.true_position_mm - before
+        assert moved > 150.0, status
+        assert status["odometry_mm"] == pytest.approx(status["sim"]["true_position_mm"], rel=0.10)
+        assert status["sim"]["true_position_mm"] == pytest.approx(robot.true_position_mm, abs=40)
+        assert status["loop"]["cycles"] > 50
+        assert len(status["segments"]) == 6
+        assert all(len(seg["servos"]) == 4 for seg in status["segments"])
+        servo = status["segments"][0]["servos"][0]
+        assert {"id", "ok", "position_deg", "current_ma", "temperature_c", "voltage_v"} <= set(
+            servo
+        )
+        assert servo["temperature_c"] is not None and servo["voltage_v"] is not None
+
+
+async def test_stop_finishes_the_step_and_holds(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-stop"), robot) as (path, _task):
+        await walk_for(path, 1.5)
+        reply = await call(path, "stop")
+        assert reply["state"] in ("stopping", "holding")
+        for _ in range(60):
+            status = await call(path, "status")
+            if status["state"] == "holding":
+                break
+            await asyncio.sleep(0.05)
+        assert status["state"] == "holding"
+        held_at = robot.true_position_mm
+        await asyncio.sleep(1.0)
+        assert robot.true_position_mm == pytest.approx(held_at, abs=0.5)
+        status = await call(path, "status")
+        assert any(seg["gripping"] for seg in status["segments"])  # held by gripping
+
+
+async def test_estop_turns_every_servo_off(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-estop"), robot) as (path, _task):
+        await walk_for(path, 0.8)
+        result = await call(path, "estop")
+        assert result["state"] == "estop"
+        assert all(s.torque_mode is TorqueMode.OFF for s in robot.servo_states())
+        status = await call(path, "status")
+        assert status["state"] == "estop" and status["torque"] == "off"
+        # walking again turns the torque back on
+        await call(path, "walk")
+        await asyncio.sleep(0.3)
+        assert all(s.torque_mode is TorqueMode.ON for s in robot.servo_states())
+
+
+# The two-motion gait needs its ends to press differently hard; 20 mm wider than the default,
+# the wall is at 106 deg of the 110 the segments can open, so both ends press at the limit alike
+# and it crawls at 3 mm/step (measured): the regressive wave, which needs no such difference, is
+# the gait for that pipe. Neither run changes the config: the grips are found by current.
+@pytest.mark.parametrize(("wall_mm", "gait"), [(230.0, "two-motion"), (270.0, "regressive-wave")])
+async def test_grip_by_current_on_walls_of_other_widths(short_dir, wall_mm, gait):
+    robot = robot_on(wall_mm)
+    name = f"e2e-wall{int(wall_mm)}"
+    async with running(make_config(short_dir, name), robot) as (path, _task):
+        grips = set()
+        await call(path, "walk", gait=gait)
+        for _ in range(40):
+            status = await call(path, "status")
+            grips |= {seg["index"] for seg in status["segments"] if seg["gripping"]}
+            await asyncio.sleep(0.1)
+        assert grips == set(range(6))  # every segment found the wall by its current
+        assert robot.true_position_mm > 100.0, status
+        assert status["loop"]["step_timeouts"] == 0
+        assert status["odometry_mm"] == pytest.approx(robot.true_position_mm, rel=0.10)
+
+
+async def test_bad_input_gets_errors_and_the_daemon_keeps_walking(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-bad"), robot) as (path, _task):
+        await call(path, "walk")
+        reader, writer = await asyncio.open_unix_connection(str(path), limit=1 << 20)
+        hello = json.loads(await reader.readline())
+        assert hello["event"] == "hello" and hello["version"] == 1
+
+        async def send(raw: bytes):
+            writer.write(raw + b"\n")
+            await writer.drain()
+            return json.loads(await reader.readline())
+
+        assert (await send(b"{not json"))["error"]["code"] == "bad_json"
+        assert (await send(b"[1, 2]"))["error"]["code"] == "bad_request"
+        assert (await send(b'{"id": 1, "cmd": "fly"}'))["error"]["code"] == "unknown_command"
+        bad = await send(b'{"id": 2, "cmd": "walk", "args": {"steps": "many"}}')
+        assert bad["id"] == 2 and bad["error"]["code"] == "bad_args"
+        bad = await send(b'{"id": 3, "cmd": "walk", "args": {"gait": "moonwalk"}}')
+        assert bad["error"]["code"] == "bad_args" and "two-motion" in bad["error"]["message"]
+        bad = await send(b'{"id": 4, "cmd": "status", "args": {"verbose": true}}')
+        assert bad["error"]["code"] == "bad_args"
+        writer.write(b'{"id": 5, "cmd": "sta')  # and leave mid-line
+        writer.close()
+        # an oversized line closes that connection only
+        r2, w2 = await asyncio.open_unix_connection(str(path), limit=1 << 20)
+        await r2.readline()
+        w2.write(b"x" * (70 * 1024) + b"\n")
+        with contextlib.suppress(ConnectionError):
+            await w2.drain()
+        rest = await asyncio.wait_for(r2.read(), 5)
+        assert b"line_too_long" in rest or rest == b""
+        w2.close()
+        before = robot.true_position_mm
+        await asyncio.sleep(1.0)
+        status = await call(path, "status")
+        assert status["state"] == "walking" and robot.true_position_mm > before
+
+
+async def test_fifty_clients_at_once(short_dir):
+    async with running(make_config(short_dir, "e2e-fifty"), robot_on()) as (path, _task):
+        await call(path, "walk")
+        replies = await asyncio.gather(*(request(path, "status") for _ in range(50)))
+        assert all(r["ok"] and r["result"]["state"] == "walking" for r in replies)
+
+
+async def test_watch_streams_telemetry(short_dir):
+    async with running(make_config(short_dir, "e2e-watch"), robot_on()) as (path, _task):
+        await call(path, "walk")
+        async with await Connection.open(path) as connection:
+            reply = await connection.call("watch")
+            assert reply["ok"]
+            events = [(await connection.next_event())[0] for _ in range(5)]
+        assert all(e["event"] == "telemetry" for e in events)
+        assert events[-1]["t_s"] > events[0]["t_s"]
+        assert {"state", "step", "odometry_mm", "true_position_mm"} <= set(events[-1])
+
+
+async def test_fault_injection_through_the_socket(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-fault"), robot) as (path, _task):
+        result = await call(path, "fault", action="inject", servo=7, kind="weak", factor=0.5)
+        assert "weak" in result["injected"]
+        assert robot.active_faults()
+        bad = await request(path, "fault", {"action": "inject", "servo": 7, "kind": "melt"})
+        assert bad["error"]["code"] == "bad_args"
+        assert (await call(path, "fault", action="clear"))["cleared"] >= 1
+        assert not robot.active_faults()
+
+
+async def test_a_second_daemon_on_the_same_socket_is_refused(short_dir):
+    config = make_config(short_dir, "e2e-first")
+    async with running(config, robot_on()) as (path, _task):
+        second = make_config(short_dir, "e2e-second")
+        with pytest.raises(AlreadyRunningError, match="another wormd"):
+            await daemon.run(second, Notifier(None))
+        assert (await request(path, "status"))["ok"]  # the first one is untouched
+
+
+async def test_sd_notify_ready_watchdog_and_no_watchdog_while_the_loop_stalls(
+    short_dir, monkeypatch
+):
+    notify_path = short_dir / "notify"
+    receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    receiver.bind(str(notify_path))
+    receiver.setblocking(False)
+    notifier = Notifier(str(notify_path), watchdog_usec=200_000)  # ping every 0.1 s
+    loop = asyncio.get_running_loop()
+    stall = asyncio.Event()
+    original = Runtime._cycle
+
+    async def cycle(self, now_s):
+        if stall.is_set():  # a hung bus transaction: this cycle does not end for 1.5 s
+            await asyncio.sleep(1.5)
+            stall.clear()
+        await original(self, now_s)
+
+    monkeypatch.setattr(Runtime, "_cycle", cycle)
+
+    async def messages(seconds: float) -> list[str]:
+        got: list[str] = []
+        end = loop.time() + seconds
+        while loop.time() < end:
+            try:
+                got.append(receiver.recv(4096).decode())
+            except BlockingIOError:
+                await asyncio.sleep(0.01)
+        return got
+
+    try:
+        config = make_config(short_dir, "e2e-notify")
+        async with running(config, robot_on(), notifier) as (path, _task):
+            first = await messages(1.0)
+            assert any("READY=1" in m.split("\n") for m in first)
+            assert sum(m == "WATCHDOG=1" for m in first) >= 5
+            stall.set()
+            await asyncio.sleep(0.2)
+            during = await messages(1.0)
+            assert "WATCHDOG=1" not in during
+            assert (await request(path, "status"))["ok"]  # the daemon itself still answers
+            after = await messages(1.0)
+            assert "WATCHDOG=1" in after  # and pings again once the loop keeps time
+        final = await messages(0.3)
+        assert "STOPPING=1" in final
+    finally:
+        receiver.close()
