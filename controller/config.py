@@ -1000,10 +1000,24 @@ def known_keys() -> tuple[str, ...]:
 # Whole-config checks
 
 
-def cycle_wire_time_s(config: Config) -> float:
-    """Line time of one control cycle: every goal in one packet, then the read of every servo."""
+def cycle_wire_time_s(config: Config, *, mean: bool = False) -> float:
+    """Line time of one control cycle: every goal in one packet, then the read of every servo.
+
+    Every ``loop.full_read_every`` cycles one servo's read is the whole present block instead
+    (its temperature and voltage too): by default the time of such a cycle, the longest, which
+    the period must fit; with ``mean=True`` the average over the cycles.
+    """
+    bus = config.bus.bus_config()
     plan = ReadPlan(config.robot.all_servo_ids(), config.loop.read_fields)
-    return plan.wire_time_s(config.bus.bus_config())
+    wire_s = plan.wire_time_s(bus)
+    every = config.loop.full_read_every
+    if every > 0:
+        whole = ReadPlan(config.robot.all_servo_ids()[:1], None)
+        extra_s = (whole.reply_bytes - plan.reply_bytes) * bus.byte_time_s + (
+            whole.request_bytes - plan.request_bytes
+        ) * bus.byte_time_s
+        wire_s += extra_s / every if mean else extra_s
+    return wire_s
 
 
 def control_period_s(config: Config) -> float:

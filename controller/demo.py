@@ -1,108 +1,156 @@
-"""``make demo``: walk the simulated six-segment robot through the real bus and say what it did.
+"""``make demo``: start wormd on the simulated robot, walk it through wormctl, report, stop.
 
-Everything goes over the wire as it would on the robot: torque on for all 24 servos in one long
-packet, then for each step of the paper's two-motion gait one long packet of goal positions and
-status reads of every servo until each has arrived or has stopped against the wall (gripping).
-The in-process simulator answers with the same bytes a servo would. This is the one module of
-``controller`` that looks into the simulator, for the true position to print beside the result;
-the daemon (a later issue) replaces it.
+Everything is the product as a user runs it: ``wormd --sim`` in its own process (the in-process
+simulated six-segment robot behind the real bus code, with the line's wire time modelled), and
+``wormctl`` commands over the daemon's socket: ``walk``, a few ``status`` reads while it crawls,
+``stop`` (finish the step, hold by gripping), then SIGTERM for the daemon's safe stop. The demo
+exits 0 when the daemon started, the robot crawled forward, and the daemon stopped cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
+from typing import Any
 
-from controller.bus import Bus, BusConfig, ReadPlan
-from controller.transport import SerialTransport
-from sim.gaits import two_motion_gait
-from sim.protocol_sim import get_robot
+from controller.cliutil import OneLineParser
+from controller.wormctl import request_sync
 
-#: Servo sign per position within a segment: near A, near C, far A, far C (A +theta/2, C -theta/2,
-#: mirrored on the far side). The daemon's config will own this; the demo uses the default.
-DEFAULT_SIGNS = (1.0, -1.0, -1.0, 1.0)
-ARRIVED_DEG = 1.0
-STALL_READS = 3
+STARTUP_TIMEOUT_S = 30.0
 
 
-def servo_goals(angles_deg: tuple[float, ...]) -> dict[int, float]:
-    goals: dict[int, float] = {}
-    for segment, theta in enumerate(angles_deg):
-        for k, sign in enumerate(DEFAULT_SIGNS):
-            goals[4 * segment + k + 1] = sign * theta / 2.0
-    return goals
+def _wormctl(socket: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "controller.wormctl", "--socket", str(socket), *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=30,
+    )
 
 
-async def walk(cycles: int, url: str) -> dict[str, float]:
-    transport = SerialTransport.open(url)
-    bus = Bus(transport, BusConfig())
-    ids = tuple(range(1, 25))
-    plan = ReadPlan(ids, fields=("present_position",))
-    await bus.write_register(ids, "torque_enable", 1)
-    robot = get_robot(url.removeprefix("sim://").split("?")[0])
-    gait = two_motion_gait(6)
-    start_mm = robot.true_position_mm
-    started = time.monotonic()
-    steps = 0
-    for cycle in range(cycles):
-        for angles in gait.steps:
-            goals = servo_goals(tuple(angles))
-            await bus.write_goals(goals)
-            last: dict[int, float] = {}
-            still = 0
-            while True:
-                result = await bus.cycle(plan)
-                positions = {
-                    i: r["present_position"] for i, r in result.readings.items() if r is not None
-                }
-                arrived = all(
-                    abs(positions.get(i, 1e9) - g) <= ARRIVED_DEG for i, g in goals.items()
-                )
-                moved = any(abs(positions[i] - last.get(i, 1e9)) > 0.05 for i in positions)
-                still = 0 if moved else still + 1
-                last = positions
-                if arrived or still >= STALL_READS:
-                    break
-            steps += 1
-        print(
-            f"cycle {cycle + 1:2d}/{cycles}: tail at {robot.true_position_mm:7.1f} mm", flush=True
+def _status(socket: Path) -> dict[str, Any]:
+    done = _wormctl(socket, "status", "--json")
+    if done.returncode != 0:
+        raise RuntimeError(f"wormctl status failed: {done.stderr.strip() or done.stdout.strip()}")
+    reply: dict[str, Any] = json.loads(done.stdout)
+    return reply["result"]  # type: ignore[no-any-return]
+
+
+def _wait_for_daemon(socket: Path, daemon: subprocess.Popen[str]) -> None:
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if daemon.poll() is not None:
+            raise RuntimeError(f"wormd exited with status {daemon.returncode} while starting")
+        if socket.exists():
+            try:
+                if request_sync(socket, "status", timeout_s=2.0).get("ok"):
+                    return
+            except OSError:
+                pass
+        time.sleep(0.1)
+    raise RuntimeError(f"wormd did not answer on {socket} within {STARTUP_TIMEOUT_S:.0f} s")
+
+
+def run(seconds: float, gait: str | None) -> int:
+    workdir = Path(tempfile.mkdtemp(prefix="wormd-demo-", dir="/tmp"))
+    socket = workdir / "wormd.sock"
+    log_path = workdir / "wormd.log"
+    command = [
+        sys.executable,
+        "-m",
+        "controller.daemon",
+        "--sim",
+        "--socket",
+        str(socket),
+        "--state-dir",
+        str(workdir / "state"),
+    ]
+    print(f"$ wormd --sim --socket {socket}")
+    with log_path.open("w") as log_file:
+        daemon = subprocess.Popen(
+            command, stdout=log_file, stderr=subprocess.STDOUT, text=True, env=dict(os.environ)
         )
-    elapsed = time.monotonic() - started
-    await bus.write_register(ids, "torque_enable", 0)
-    distance = robot.true_position_mm - start_mm
-    transport.close()
-    return {
-        "steps": steps,
-        "distance_mm": distance,
-        "mm_per_step": distance / steps,
-        "seconds": elapsed,
-        "tx_bytes": bus.counters.tx_bytes,
-        "rx_bytes": bus.counters.rx_bytes,
-        "timeouts": bus.counters.timeouts,
-        "checksum_errors": bus.counters.checksum_errors,
-    }
+        try:
+            _wait_for_daemon(socket, daemon)
+            walk_args = ["walk"] + ([gait] if gait else [])
+            print(f"$ wormctl {' '.join(walk_args)}")
+            done = _wormctl(socket, *walk_args)
+            print(done.stdout.rstrip() or done.stderr.rstrip())
+            if done.returncode != 0:
+                return 1
+            start = _status(socket)
+            started_at = time.monotonic()
+            while (elapsed := time.monotonic() - started_at) < seconds:
+                time.sleep(min(2.0, seconds - elapsed))
+                now = _status(socket)
+                print(
+                    f"  {time.monotonic() - started_at:4.1f} s: step {now['gait']['step']:3d}, "
+                    f"odometry {now['odometry_mm']:7.1f} mm, "
+                    f"true position {now['sim']['true_position_mm']:7.1f} mm"
+                )
+            print("$ wormctl stop")
+            print(_wormctl(socket, "stop").stdout.rstrip())
+            time.sleep(1.0)
+            print("$ wormctl status")
+            shown = _wormctl(socket, "status")
+            print(shown.stdout.rstrip())
+            end = _status(socket)
+        finally:
+            if daemon.poll() is None:
+                daemon.send_signal(signal.SIGTERM)
+            try:
+                status = daemon.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+                status = daemon.wait()
+    distance = end["sim"]["true_position_mm"] - start["sim"]["true_position_mm"]
+    odometry = end["odometry_mm"] - start["odometry_mm"]
+    elapsed_s = seconds + 1.0
+    loop = end["loop"]
+    print(
+        f"\nwalked {distance:.1f} mm in {elapsed_s:.0f} s ({distance / elapsed_s:.1f} mm/s, "
+        f"{end['gait']['step']} steps); odometry said {odometry:.1f} mm "
+        f"({100 * (odometry - distance) / distance:+.1f} %)"
+        if distance
+        else "\nthe robot did not move"
+    )
+    print(
+        f"loop: period {1000 * loop['period_s']:.1f} ms, cycle p50 {loop['cycle_p50_ms']:.1f} ms, "
+        f"p99 {loop['cycle_p99_ms']:.1f} ms, overruns {loop['overruns']} of {loop['cycles']} "
+        f"cycles; bus: {end['bus']['timeouts']} timeouts, "
+        f"{end['bus']['checksum_errors']} checksum errors"
+    )
+    print(f"wormd stopped with exit status {status} (its log: {log_path})")
+    ok = status == 0 and distance > 0
+    if ok:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return 0 if ok else 1
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=10, help="gait cycles to walk (default 10)")
-    parser.add_argument(
-        "--url", default="sim://demo?segments=6&wire_time=1", help="in-process simulator URL"
+    parser: argparse.ArgumentParser = OneLineParser(
+        prog="demo", description=__doc__.splitlines()[0] if __doc__ else None
     )
+    parser.add_argument("--seconds", type=float, default=8.0, help="how long to walk (default 8)")
+    parser.add_argument("--gait", help="the gait to walk (default: the daemon's)")
     args = parser.parse_args(argv)
-    if args.cycles < 1:
-        parser.error("--cycles must be at least 1")
-    print("wormd demo: six-segment robot on the simulated 250 mm course, two-motion gait")
-    summary = asyncio.run(walk(args.cycles, args.url))
-    print(
-        f"walked {summary['steps']:.0f} steps in {summary['seconds']:.1f} s: "
-        f"{summary['distance_mm']:.1f} mm ({summary['mm_per_step']:.1f} mm per step) toward "
-        f"the target; bus {summary['tx_bytes']:.0f} bytes out, {summary['rx_bytes']:.0f} in, "
-        f"{summary['timeouts']:.0f} timeouts, {summary['checksum_errors']:.0f} checksum errors"
-    )
-    return 0 if summary["distance_mm"] > 0 else 1
+    if not args.seconds > 0:
+        parser.error("--seconds must be positive")
+    print("wormd demo: the simulated six-segment robot in its 250 mm channel")
+    try:
+        return run(args.seconds, args.gait)
+    except (RuntimeError, OSError, subprocess.TimeoutExpired) as exc:
+        print(f"demo: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -28,15 +28,25 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import structlog
 
 from controller import protocol as proto
 from controller.bus import Bus, ReadPlan
-from controller.config import Config
+from controller.config import Config, control_period_s, cycle_wire_time_s
 from controller.gait import StepExecutor, StepSettings, builtin_gaits
+from controller.learn import (
+    DEFAULT_BUDGET_S,
+    DEFAULT_STEPS,
+    DEFAULT_TRIALS,
+    LearnJob,
+    load_stored_gaits,
+    run_learn_job,
+)
 from controller.odometry import Odometer
+from controller.paths import default_state_dir
 from controller.sdnotify import Notifier
 from controller.segments import ServoMap, make_segments
 from controller.server import CommandError
@@ -113,9 +123,8 @@ class RuntimeSettings:
 
     params: RobotParams  # the onboard model: geometry, servo spec, the nominal course
     servo_map: ServoMap
-    period_s: float | None  # None: from the read plan's wire time
-    period_margin: float
-    min_period_s: float
+    period_s: float  # the control period (``controller.config.control_period_s``)
+    wire_time_s: float  # line time of the longest cycle
     read_fields: tuple[str, ...]
     full_read_every: int
     summary_interval_s: float
@@ -128,6 +137,7 @@ class RuntimeSettings:
     tolerance_deg: float
     on_shutdown: str
     telemetry_hz: float
+    state_dir: Path
 
     @staticmethod
     def model_params(config: Config) -> RobotParams:
@@ -159,9 +169,8 @@ class RuntimeSettings:
         return cls(
             params=cls.model_params(config),
             servo_map=servo_map,
-            period_s=config.loop.period_s,
-            period_margin=config.loop.period_margin,
-            min_period_s=config.loop.min_period_s,
+            period_s=control_period_s(config),
+            wire_time_s=cycle_wire_time_s(config),
             read_fields=tuple(config.loop.read_fields),
             full_read_every=config.loop.full_read_every,
             summary_interval_s=config.loop.summary_interval_s,
@@ -174,6 +183,7 @@ class RuntimeSettings:
             tolerance_deg=config.gait.arrive_tolerance_deg,
             on_shutdown=config.safety.on_shutdown,
             telemetry_hz=config.socket.telemetry_hz,
+            state_dir=Path(config.state_dir) if config.state_dir else default_state_dir(),
         )
 
 
@@ -207,13 +217,8 @@ class Runtime:
         self._reading_of = {s.servo_id: s for seg in self.segments for s in seg.servos}
         self.plan = ReadPlan(self.servo_map.all_ids, fields=settings.read_fields)
         self.full_plan = ReadPlan(self.servo_map.all_ids, fields=None)
-        wire_s = self.plan.wire_time_s(bus.config)
-        self.wire_time_s = wire_s
-        self.period_s = (
-            settings.period_s
-            if settings.period_s is not None
-            else max(settings.min_period_s, wire_s * (1.0 + settings.period_margin))
-        )
+        self.wire_time_s = settings.wire_time_s
+        self.period_s = settings.period_s
         self.stats = LoopStats(self.period_s)
         geometry = settings.params.geometry
         nominal = float(contact_angle_deg(settings.params.course.wall_width_mm, geometry))
@@ -231,6 +236,10 @@ class Runtime:
         )
         self.odometer = Odometer(settings.params)
         self.gaits: dict[str, Gait] = dict(gaits or builtin_gaits(n))
+        stored, self.state_errors = load_stored_gaits(settings.state_dir, settings.params)
+        self.gaits.update(stored)
+        self.learn_job: LearnJob | None = None
+        self._learn_task: asyncio.Task[LearnJob] | None = None
         self.state = State.IDLE
         self.reason: str | None = None
         self.working: tuple[int, ...] = tuple(range(n))
@@ -288,8 +297,7 @@ class Runtime:
         while not self._stopping.is_set():
             delay = next_s - loop.time()
             if delay > 0:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._stopping.wait(), delay)
+                await asyncio.sleep(delay)  # at most one period: shutdown waits no longer
                 if self._stopping.is_set():
                     break
             started = loop.time()
@@ -350,17 +358,17 @@ class Runtime:
         goals = None
         if self.torque_on and self.goal_angles is not None:
             goals = self.servo_map.goals_deg(self.goal_angles, self.working)
-        result = await self.bus.cycle(self.plan, goals)
-        for sid, values in result.readings.items():
-            self._reading_of[sid].update(values, int(result.status.get(sid, 0)))
+        if goals:
+            await self.bus.write_goals(goals)
+        ids = self.servo_map.all_ids
+        whole = -1  # the servo read whole this cycle (temperature, voltage), in place of its read
         every = self.settings.full_read_every
         if every > 0 and self.stats.cycles % every == 0:
-            ids = self.servo_map.all_ids
-            sid = ids[self._full_cursor % len(ids)]
+            whole = ids[self._full_cursor % len(ids)]
             self._full_cursor += 1
-            values, flags = await self.bus.read(sid, self.full_plan)
-            if values is not None:
-                self._reading_of[sid].update(values, int(flags))
+        for sid in ids:
+            values, flags = await self.bus.read(sid, self.full_plan if sid == whole else self.plan)
+            self._reading_of[sid].update(values, int(flags))
         for segment in self.segments:
             segment.refresh(self.servo_map)
         angles = [seg.angle_deg for seg in self.segments]
@@ -404,6 +412,10 @@ class Runtime:
 
     async def shutdown(self) -> None:
         """The safe stop at SIGTERM: hold by gripping (torque stays on) or relax, per config."""
+        if self._learn_task is not None and not self._learn_task.done():
+            self._learn_task.cancel()  # the worker is killed; nothing half-written is kept
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._learn_task
         if self.settings.on_shutdown == "relax" or self.state is State.ESTOP:
             await self._torque_off()
         # "hold": the servos keep their last goals with torque on; the robot stays gripping.
@@ -529,7 +541,34 @@ class Runtime:
         return {"state": self.state.value, "detail": f"moving every segment to {REST_DEG} deg"}
 
     async def _cmd_learn(self, args: dict[str, Any]) -> dict[str, Any]:
-        raise CommandError("refused", "online relearning is not available in this version of wormd")
+        """Learn a gait over the working segments in a worker process (see controller.learn)."""
+        self._check_args(args, {"budget_s": (int, float), "trials": (int,), "steps": (int,)})
+        if self.learn_job is not None and self.learn_job.state == "running":
+            raise CommandError("refused", "a gait is being learned already; see status")
+        if len(self.working) < MIN_WORKING_SEGMENTS:
+            raise CommandError(
+                "refused",
+                f"{len(self.working)} working segments cannot crawl: peristalsis needs "
+                f"{MIN_WORKING_SEGMENTS}",
+            )
+        budget = float(args.get("budget_s", DEFAULT_BUDGET_S))
+        trials = args.get("trials", DEFAULT_TRIALS)
+        steps = args.get("steps", DEFAULT_STEPS)
+        if not budget > 0 or trials < 1 or steps < 1:
+            raise CommandError("bad_args", "budget_s must be positive, trials and steps at least 1")
+        job = LearnJob(self.working, trials, steps, budget)
+        self.learn_job = job
+
+        def finished(task: asyncio.Task[LearnJob]) -> None:
+            if not task.cancelled() and job.gait is not None:
+                self.gaits[job.gait.name] = job.gait
+
+        self._learn_task = asyncio.create_task(
+            run_learn_job(job, self.settings.params, self.settings.state_dir), name="learn"
+        )
+        self._learn_task.add_done_callback(finished)
+        log.info("learn", working=list(self.working), trials=trials, budget_s=budget)
+        return job.as_dict()
 
     async def _cmd_fault(self, args: dict[str, Any]) -> dict[str, Any]:
         """Inject or clear a simulated fault (the simulator only; see ``sim.faults``)."""
@@ -637,6 +676,8 @@ class Runtime:
                 "segment_phases": self.executor.phases,
             },
             "torque": "on" if self.torque_on else "off",
+            "learning": None if self.learn_job is None else self.learn_job.as_dict(),
+            "gait_files_ignored": self.state_errors,
             "odometry_mm": round(self.odometer.distance_mm, 2),
             "speed_mm_per_s": self.speed_mm_per_s(),
             "sim": sim,

@@ -11,6 +11,7 @@ import signal
 import socket
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -36,14 +37,17 @@ def short_dir():
 
 
 def make_config(short_dir: Path, name: str, **sections):
-    data: dict[str, dict[str, object]] = {
+    data: dict[str, object] = {
         "bus": {"port": f"sim://{name}", "baud": 460_800},  # the test robots answer at once
         "socket": {"path": str(short_dir / "wormd.sock")},
         "loop": {"period_s": 0.03},
         "logging": {"level": "warning", "format": "json"},
+        "state_dir": str(short_dir / "state"),
     }
     for key, value in sections.items():
-        data.setdefault(key, {}).update(value)
+        section = data.setdefault(key, {})
+        assert isinstance(section, dict)
+        section.update(value)
     return config_from_mapping(data)
 
 
@@ -290,3 +294,62 @@ async def test_sd_notify_ready_watchdog_and_no_watchdog_while_the_loop_stalls(
         assert "STOPPING=1" in final
     finally:
         receiver.close()
+
+
+async def wait_for_learning(path: Path, timeout_s: float = 60.0) -> Any:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while loop.time() < end:
+        status = await call(path, "status")
+        if status["learning"]["state"] != "running":
+            return status
+        await asyncio.sleep(0.2)
+    raise AssertionError("learning did not end")
+
+
+async def test_learn_runs_beside_the_loop_and_adds_a_stored_gait(short_dir):
+    robot = robot_on()
+    config = make_config(short_dir, "e2e-learn")
+    async with running(config, robot) as (path, _task):
+        await call(path, "walk")
+        job = await call(path, "learn", trials=200, steps=20, budget_s=60)
+        assert job["state"] == "running" and job["working_segments"] == [0, 1, 2, 3, 4, 5]
+        again = await request(path, "learn", {"trials": 10})
+        assert again["error"]["code"] == "refused"
+        cycles_before = (await call(path, "status"))["loop"]["cycles"]
+        status = await wait_for_learning(path)
+        assert status["learning"]["state"] == "done", status["learning"]
+        assert status["learning"]["gait"] == "learned-012345"
+        assert status["state"] == "walking"  # it kept walking all along
+        assert status["loop"]["cycles"] > cycles_before
+        assert (short_dir / "state" / "learned-012345.npz").is_file()
+        names = [g["name"] for g in (await call(path, "gaits"))["gaits"]]
+        assert "learned-012345" in names
+        assert (await call(path, "walk", gait="learned-012345"))["gait"] == "learned-012345"
+    # a restarted daemon finds the stored gait
+    async with running(make_config(short_dir, "e2e-learn2"), robot_on()) as (path, _task):
+        names = [g["name"] for g in (await call(path, "gaits"))["gaits"]]
+        assert "learned-012345" in names
+        assert (await call(path, "status"))["gait_files_ignored"] == []
+
+
+async def test_learning_over_its_budget_keeps_nothing(short_dir):
+    async with running(make_config(short_dir, "e2e-budget"), robot_on()) as (path, _task):
+        await call(path, "learn", budget_s=0.5)  # the paper's full budget cannot fit
+        status = await wait_for_learning(path, 20.0)
+        assert status["learning"]["state"] == "over_budget"
+        assert "budget" in status["learning"]["message"]
+        assert not list((short_dir / "state").glob("*.npz"))
+
+
+async def test_a_corrupt_gait_file_is_reported_and_ignored(short_dir):
+    state = short_dir / "state"
+    state.mkdir()
+    (state / "learned-012345.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    async with running(make_config(short_dir, "e2e-corrupt"), robot_on()) as (path, _task):
+        status = await call(path, "status")
+        (ignored,) = status["gait_files_ignored"]
+        assert ignored["file"].endswith("learned-012345.npz") and ignored["error"]
+        names = [g["name"] for g in (await call(path, "gaits"))["gaits"]]
+        assert "learned-012345" not in names
+        await call(path, "walk")  # and the daemon works as ever

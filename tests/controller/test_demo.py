@@ -1,22 +1,27 @@
-"""`make demo` walks the simulated robot forward through the bus and exits 0."""
+"""`make demo`: wormd in its own process, driven by wormctl, walks forward and stops cleanly."""
 
 from __future__ import annotations
+
+import re
 
 import pytest
 
 from controller import demo
 
 
-@pytest.mark.timeout(30)
-def test_demo_walks_forward(capsys):
-    assert demo.main(["--cycles", "2", "--url", "sim://demo-test?segments=6"]) == 0
+@pytest.mark.timeout(90)
+def test_demo_walks_forward_and_stops_the_daemon(capsys):
+    assert demo.main(["--seconds", "3"]) == 0
     out = capsys.readouterr().out
-    assert "toward the target" in out
-    assert "mm per step" in out
+    assert "$ wormctl walk" in out and "$ wormctl stop" in out
+    walked = re.search(r"walked (\d+\.\d) mm", out)
+    assert walked is not None and float(walked.group(1)) > 50.0, out
+    assert "state: holding" in out  # the status table after stop
+    assert "wormd stopped with exit status 0" in out
 
 
 def test_demo_rejects_a_bad_argument(capsys):
     with pytest.raises(SystemExit) as exc:
-        demo.main(["--cycles", "0"])
+        demo.main(["--seconds", "0"])
     assert exc.value.code == 2
-    assert "--cycles must be at least 1" in capsys.readouterr().err
+    assert "--seconds must be positive" in capsys.readouterr().err

@@ -1,0 +1,226 @@
+"""Learning a gait beside the control loop, and the gaits kept in the state directory.
+
+``wormctl learn`` trains the low-memory Actor-Critic (``learning``, factored form) over the
+working segments in a worker process, so the control loop never waits for it: the onboard
+kinematic model (``model`` section) is the world it learns in, failed segments resting limp.
+A run has a time budget; a run over it is stopped and nothing is kept. A finished run is saved
+atomically in the state directory (``learning.store``: a version, the geometry, the working mask,
+a checksum) as ``learned-<mask>.npz`` and becomes the gait ``learned-<mask>`` (mask: the working
+segments, e.g. ``012345``).
+
+At start the daemon loads every ``*.npz`` in the state directory that was learned for this robot
+(its geometry and segment count); a file that is corrupt, of another version or for another
+robot is reported in the log and in ``status`` and otherwise ignored.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from sim.gaits import Gait
+from sim.params import RobotParams
+
+log = structlog.get_logger(__name__)
+
+#: The paper's six-segment budget: 45,000 trials x 140 steps, alpha 0.4, gamma 0.7.
+DEFAULT_TRIALS = 45_000
+DEFAULT_STEPS = 140
+DEFAULT_ALPHA = 0.4
+DEFAULT_GAMMA = 0.7
+DEFAULT_BUDGET_S = 120.0
+
+
+def mask_name(working: Sequence[int]) -> str:
+    return "".join(str(k) for k in working)
+
+
+def gait_name(working: Sequence[int]) -> str:
+    return f"learned-{mask_name(working)}"
+
+
+def _gait_of(working: Sequence[int], cycle_deg: Any) -> Gait:
+    return Gait(gait_name(working), tuple(tuple(float(a) for a in row) for row in cycle_deg))
+
+
+def learn_in_worker(
+    params: RobotParams,
+    working: tuple[int, ...],
+    trials: int,
+    steps: int,
+    seed: int,
+    out_path: str,
+) -> dict[str, Any]:
+    """Train and save (runs in the worker process); returns the gait and its speed."""
+    from learning.mdp import GaitMDP  # noqa: PLC0415 - the worker imports what it needs
+    from learning.store import save_result  # noqa: PLC0415
+    from learning.train import train  # noqa: PLC0415
+    from learning.training import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
+
+    mdp = GaitMDP(params, working)
+    config = TrainConfig(
+        algorithm="actor-critic-factored",
+        trials=trials,
+        steps=steps,
+        alpha=DEFAULT_ALPHA,
+        gamma=DEFAULT_GAMMA,
+        seed=seed,
+        parallel_episodes=recommended_parallel_episodes(len(working)),
+    )
+    result = train(mdp, config)
+    save_result(out_path, mdp, result)
+    per_step, per_s = mdp.cycle_speed(result.greedy_cycle)
+    cycle_deg = mdp.angles_deg(result.greedy_cycle).reshape(-1, params.n_segments).tolist()
+    return {
+        "cycle_deg": cycle_deg,
+        "mm_per_step": per_step,
+        "mm_per_s": per_s,
+        "wall_s": result.wall_s,
+        "table_bytes": result.table_bytes,
+    }
+
+
+@dataclass
+class LearnJob:
+    """One learning run in a worker process, watched from the event loop."""
+
+    working: tuple[int, ...]
+    trials: int
+    steps: int
+    budget_s: float
+    started_s: float = field(default_factory=time.monotonic)
+    state: str = "running"  # running, done, failed, over_budget
+    message: str | None = None
+    result: dict[str, Any] | None = None
+    gait: Gait | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        elapsed = time.monotonic() - self.started_s
+        return {
+            "state": self.state,
+            "working_segments": list(self.working),
+            "trials": self.trials,
+            "steps": self.steps,
+            "budget_s": self.budget_s,
+            "elapsed_s": round(elapsed, 1),
+            "message": self.message,
+            "gait": None if self.gait is None else self.gait.name,
+            "mm_per_step": None if self.result is None else round(self.result["mm_per_step"], 2),
+            "mm_per_s": None if self.result is None else round(self.result["mm_per_s"], 1),
+        }
+
+
+def _worker_main(connection: Any, *args: Any) -> None:
+    """The worker process: learn, send back the result or the error, exit."""
+    try:
+        connection.send(("ok", learn_in_worker(*args)))
+    except BaseException as exc:  # everything goes back to the daemon as a message
+        connection.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        connection.close()
+
+
+async def run_learn_job(
+    job: LearnJob, params: RobotParams, state_dir: Path, seed: int = 0
+) -> LearnJob:
+    """Run ``job`` in a fresh worker process within its budget; never raises.
+
+    The process is spawned (the daemon has threads, which fork would copy half-alive); its
+    answer comes back over a pipe that the event loop watches, so no thread waits for it. Over
+    budget, or when this coroutine is cancelled (the daemon stopping), the worker is killed.
+    """
+    out = state_dir / f"{gait_name(job.working)}.npz"
+    loop = asyncio.get_running_loop()
+    context = multiprocessing.get_context("spawn")
+    receiver, sender = context.Pipe(duplex=False)
+    process = context.Process(
+        target=_worker_main,
+        args=(sender, params, job.working, job.trials, job.steps, seed, str(out)),
+        name="wormd-learn",
+        daemon=True,
+    )
+    answered: asyncio.Future[None] = loop.create_future()
+
+    def readable() -> None:
+        if not answered.done():
+            answered.set_result(None)
+
+    try:
+        os.makedirs(state_dir, exist_ok=True)  # a mkdir: not worth a thread
+        process.start()
+        sender.close()
+        loop.add_reader(receiver.fileno(), readable)
+        try:
+            await asyncio.wait_for(answered, job.budget_s)
+        finally:
+            loop.remove_reader(receiver.fileno())
+        try:
+            status, payload = receiver.recv()
+        except EOFError:
+            status, payload = "error", f"the worker died (exit status {process.exitcode})"
+    except TimeoutError:
+        job.state = "over_budget"
+        job.message = (
+            f"learning did not finish within its budget of {job.budget_s:g} s; nothing was "
+            "kept (give a larger budget)"
+        )
+        log.warning("learn_over_budget", budget_s=job.budget_s)
+        return job
+    except OSError as exc:
+        status, payload = "error", f"cannot start the learning worker: {exc}"
+    finally:
+        if process.is_alive():
+            process.kill()
+        if process.pid is not None:
+            await loop.run_in_executor(None, process.join, 5.0)
+        receiver.close()
+    if status != "ok":
+        job.state = "failed"
+        job.message = f"learning failed: {payload}"
+        log.error("learn_failed", error=payload)
+        return job
+    job.result = payload
+    job.gait = _gait_of(job.working, payload["cycle_deg"])
+    job.state = "done"
+    job.message = f"saved to {out}"
+    log.info(
+        "learned",
+        gait=job.gait.name,
+        mm_per_step=round(payload["mm_per_step"], 2),
+        wall_s=round(payload["wall_s"], 1),
+    )
+    return job
+
+
+def load_stored_gaits(
+    state_dir: Path, params: RobotParams
+) -> tuple[dict[str, Gait], list[dict[str, str]]]:
+    """The gaits in ``state_dir`` learned for this robot, and the files that were refused."""
+    from learning.mdp import GaitMDP  # noqa: PLC0415
+    from learning.store import load  # noqa: PLC0415
+
+    gaits: dict[str, Gait] = {}
+    problems: list[dict[str, str]] = []
+    if not state_dir.is_dir():
+        return gaits, problems
+    for path in sorted(state_dir.glob("*.npz")):
+        try:
+            stored = load(path)
+            mdp = GaitMDP(params, stored.working, stored.levels_deg, stored.rest_deg)
+            mismatches = stored.mismatches(mdp)
+            if mismatches:
+                raise ValueError("learned for another robot: " + "; ".join(mismatches))
+            cycle = mdp.angles_deg(stored.greedy_cycle).reshape(-1, params.n_segments)
+            gaits[path.stem] = Gait(path.stem, tuple(tuple(map(float, r)) for r in cycle))
+        except Exception as exc:  # a bad file is reported and ignored, never fatal
+            problems.append({"file": str(path), "error": str(exc)})
+            log.warning("gait_file_ignored", file=str(path), error=str(exc))
+    return gaits, problems
