@@ -53,6 +53,7 @@ from sim.params import SERVOS_PER_SEGMENT, Course, Geometry
 from sim.protocol_sim import parse_url
 
 __all__ = [
+    "HEALTH_FIELDS",
     "SIM_PORT",
     "BusSection",
     "Config",
@@ -60,6 +61,7 @@ __all__ = [
     "GripConfig",
     "LoggingConfig",
     "LoopConfig",
+    "ModelConfig",
     "RobotConfig",
     "SafetyConfig",
     "ServoCalibration",
@@ -69,6 +71,7 @@ __all__ = [
     "config_from_mapping",
     "control_period_s",
     "cycle_wire_time_s",
+    "health_read_fields",
     "known_keys",
     "load_config",
     "sim_url",
@@ -89,6 +92,9 @@ PRESENT_FIELDS: Final[tuple[str, ...]] = tuple(
 )
 #: What the loop cannot do without: health needs the position, grip sensing the current.
 REQUIRED_READ_FIELDS: Final = ("present_position", "present_current")
+#: What the loop reads from one servo every ``loop.full_read_every`` cycles, in place of its
+#: read_fields: temperature and voltage too (one contiguous span, Flags 0x0F).
+HEALTH_FIELDS: Final = ("present_temperature", "present_voltage")
 #: sun_path of a Unix socket address holds 108 bytes, one of them the terminating NUL.
 MAX_SOCKET_PATH_BYTES: Final = 107
 
@@ -1000,22 +1006,28 @@ def known_keys() -> tuple[str, ...]:
 # Whole-config checks
 
 
+def health_read_fields(config: Config) -> tuple[str, ...]:
+    """The registers of the round-robin health read: ``loop.read_fields`` and HEALTH_FIELDS."""
+    return tuple(dict.fromkeys((*config.loop.read_fields, *HEALTH_FIELDS)))
+
+
 def cycle_wire_time_s(config: Config, *, mean: bool = False) -> float:
     """Line time of one control cycle: every goal in one packet, then the read of every servo.
 
-    Every ``loop.full_read_every`` cycles one servo's read is the whole present block instead
+    Every ``loop.full_read_every`` cycles one servo's read covers ``health_read_fields`` instead
     (its temperature and voltage too): by default the time of such a cycle, the longest, which
     the period must fit; with ``mean=True`` the average over the cycles.
     """
     bus = config.bus.bus_config()
-    plan = ReadPlan(config.robot.all_servo_ids(), config.loop.read_fields)
+    ids = config.robot.all_servo_ids()
+    plan = ReadPlan(ids, config.loop.read_fields)
     wire_s = plan.wire_time_s(bus)
     every = config.loop.full_read_every
     if every > 0:
-        whole = ReadPlan(config.robot.all_servo_ids()[:1], None)
-        extra_s = (whole.reply_bytes - plan.reply_bytes) * bus.byte_time_s + (
-            whole.request_bytes - plan.request_bytes
-        ) * bus.byte_time_s
+        health = ReadPlan(ids[:1], health_read_fields(config))
+        extra_s = bus.wire_time_s(health.request_bytes, health.reply_bytes) - bus.wire_time_s(
+            plan.request_bytes, plan.reply_bytes
+        )
         wire_s += extra_s / every if mean else extra_s
     return wire_s
 

@@ -35,7 +35,12 @@ import structlog
 
 from controller import protocol as proto
 from controller.bus import Bus, ReadPlan
-from controller.config import Config, control_period_s, cycle_wire_time_s
+from controller.config import (
+    Config,
+    control_period_s,
+    cycle_wire_time_s,
+    health_read_fields,
+)
 from controller.gait import StepExecutor, StepSettings, builtin_gaits
 from controller.learn import (
     DEFAULT_BUDGET_S,
@@ -62,6 +67,10 @@ MIN_WORKING_SEGMENTS = 3
 REST_DEG = 0.0
 #: How many cycle times the statistics keep (p50/p99 over the last this many cycles).
 STATS_WINDOW = 2000
+#: The loop sleeps until this long before a deadline, then yields to the event loop until it:
+#: asyncio's timers wake up to a millisecond late (epoll's resolution), which would be most of the
+#: jitter budget. Other tasks (the socket API) run during the yielding.
+SPIN_S = 0.0015
 #: The watchdog is not pinged while the loop's last this many cycles all overran.
 WATCHDOG_OVERRUN_STREAK = 3
 
@@ -126,6 +135,7 @@ class RuntimeSettings:
     period_s: float  # the control period (``controller.config.control_period_s``)
     wire_time_s: float  # line time of the longest cycle
     read_fields: tuple[str, ...]
+    health_fields: tuple[str, ...]  # the round-robin read, temperature and voltage too
     full_read_every: int
     summary_interval_s: float
     grip_threshold_ma: float
@@ -172,6 +182,7 @@ class RuntimeSettings:
             period_s=control_period_s(config),
             wire_time_s=cycle_wire_time_s(config),
             read_fields=tuple(config.loop.read_fields),
+            health_fields=health_read_fields(config),
             full_read_every=config.loop.full_read_every,
             summary_interval_s=config.loop.summary_interval_s,
             grip_threshold_ma=config.grip.current_threshold_ma,
@@ -216,7 +227,7 @@ class Runtime:
         )
         self._reading_of = {s.servo_id: s for seg in self.segments for s in seg.servos}
         self.plan = ReadPlan(self.servo_map.all_ids, fields=settings.read_fields)
-        self.full_plan = ReadPlan(self.servo_map.all_ids, fields=None)
+        self.full_plan = ReadPlan(self.servo_map.all_ids, fields=settings.health_fields)
         self.wire_time_s = settings.wire_time_s
         self.period_s = settings.period_s
         self.stats = LoopStats(self.period_s)
@@ -295,11 +306,13 @@ class Runtime:
         next_s = loop.time()
         self._last_summary_s = next_s
         while not self._stopping.is_set():
-            delay = next_s - loop.time()
+            delay = next_s - loop.time() - SPIN_S
             if delay > 0:
                 await asyncio.sleep(delay)  # at most one period: shutdown waits no longer
-                if self._stopping.is_set():
-                    break
+            while loop.time() < next_s:  # noqa: ASYNC110 - the last stretch: timers are coarse
+                await asyncio.sleep(0)
+            if self._stopping.is_set():
+                break
             started = loop.time()
             cpu0 = time.thread_time()
             await self._cycle(started)
