@@ -16,6 +16,7 @@ robot is reported in the log and in ``status`` and otherwise ignored.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import multiprocessing
 import os
 import time
@@ -37,6 +38,8 @@ DEFAULT_STEPS = 140
 DEFAULT_ALPHA = 0.4
 DEFAULT_GAMMA = 0.7
 DEFAULT_BUDGET_S = 120.0
+#: How much nicer than the daemon the learning worker runs.
+WORKER_NICE = 10
 
 
 def mask_name(working: Sequence[int]) -> str:
@@ -120,6 +123,10 @@ class LearnJob:
 
 def _worker_main(connection: Any, *args: Any) -> None:
     """The worker process: learn, send back the result or the error, exit."""
+    # The control loop comes first when the cores are busy; where a seccomp filter forbids it,
+    # the worker runs at the daemon's priority.
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICE)
     try:
         connection.send(("ok", learn_in_worker(*args)))
     except BaseException as exc:  # everything goes back to the daemon as a message

@@ -152,7 +152,11 @@ def test_hardening(unit, key, value):
 
 
 def test_system_call_filter(unit):
-    assert unit["Service"]["SystemCallFilter"] == ["@system-service", "~@privileged @resources"]
+    assert unit["Service"]["SystemCallFilter"] == [
+        "@system-service",
+        "~@privileged @resources",
+        "setpriority",  # only so that the learning worker can make itself nicer than the loop
+    ]
 
 
 def test_no_private_devices_it_would_hide_the_adapter(unit):

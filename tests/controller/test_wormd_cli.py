@@ -1,0 +1,137 @@
+"""The ``wormd`` command line: bad configs and arguments, and the daemon on a real tty."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+from controller import daemon
+from controller.wormctl import request_sync
+
+
+@pytest.fixture
+def short_dir():
+    path = Path(tempfile.mkdtemp(prefix="wc", dir="/tmp"))
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
+def test_a_bad_config_is_one_line_and_exit_status_2(tmp_path, capsys):
+    config = tmp_path / "wormd.yaml"
+    config.write_text("grip:\n  treshold_ma: 300\n")
+    assert daemon.main(["--config", str(config)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wormd: ")
+    assert "grip.treshold_ma" in err and "current_threshold_ma" in err
+
+
+def test_a_missing_config_file(tmp_path, capsys):
+    assert daemon.main(["--config", str(tmp_path / "nope.yaml")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("wormd: ") and "nope.yaml" in err and err.count("\n") == 1
+
+
+def test_sim_and_port_exclude_each_other(capsys):
+    with pytest.raises(SystemExit) as exc:
+        daemon.main(["--sim", "--port", "/dev/ttyUSB0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not allowed with" in err
+
+
+def test_a_port_that_does_not_exist_is_one_line_and_exit_1(short_dir, capsys):
+    status = daemon.main(
+        [
+            "--port",
+            "/dev/ttyNOPE9",
+            "--socket",
+            str(short_dir / "s.sock"),
+            "--state-dir",
+            str(short_dir / "state"),
+        ]
+    )
+    assert status == 1
+    err = capsys.readouterr().err
+    assert "wormd: cannot open serial port '/dev/ttyNOPE9'" in err
+    assert not (short_dir / "s.sock").exists()  # the socket went with it
+
+
+def _wait_for(path: Path, process: subprocess.Popen[str], timeout_s: float = 20.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        assert process.poll() is None, process.communicate()
+        if path.exists():
+            try:
+                if request_sync(path, "status", timeout_s=2.0)["ok"]:
+                    return
+            except OSError:
+                pass
+        time.sleep(0.1)
+    raise AssertionError(f"no daemon on {path}")
+
+
+@pytest.mark.timeout(90)
+def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
+    """The product as on the robot: wormd on a tty, the servos in another process."""
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "--pty", "--segments", "6"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    wormd = None
+    try:
+        assert sim.stdout is not None
+        tty = sim.stdout.readline().strip()
+        assert tty.startswith("/dev/pts/"), tty
+        socket_path = short_dir / "wormd.sock"
+        wormd = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "controller.daemon",
+                "--port",
+                tty,
+                "--socket",
+                str(socket_path),
+                "--state-dir",
+                str(short_dir / "state"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        _wait_for(socket_path, wormd)
+        status = request_sync(socket_path, "status")["result"]
+        assert status["sim"] is None  # a real tty: the daemon cannot see the true position
+        assert all(s["ok"] for seg in status["segments"] for s in seg["servos"])
+        refused = request_sync(
+            socket_path, "fault", {"action": "inject", "servo": 3, "kind": "dead"}
+        )
+        assert refused["ok"] is False and refused["error"]["code"] == "not_sim"
+        assert request_sync(socket_path, "walk")["ok"]
+        time.sleep(2.0)
+        status = request_sync(socket_path, "status")["result"]
+        assert status["odometry_mm"] > 50.0 and status["gait"]["step"] >= 2
+        assert status["bus"]["checksum_errors"] == 0
+        wormd.send_signal(signal.SIGTERM)
+        out, _ = wormd.communicate(timeout=20)
+        assert wormd.returncode == 0, out
+        lines = [json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"]
+        assert any(rec["event"] == "ready" for rec in lines)  # JSON lines off a terminal
+        assert any(rec["event"] == "loop" for rec in lines)  # the summary line per second
+    finally:
+        for process in (wormd, sim):
+            if process is not None and process.poll() is None:
+                process.kill()
+                process.wait()
