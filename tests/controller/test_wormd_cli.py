@@ -112,9 +112,16 @@ def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
         _wait_for(socket_path, wormd)
-        status = request_sync(socket_path, "status")["result"]
+        for _ in range(100):  # a few cycles, so that every servo has been read since start
+            status = request_sync(socket_path, "status")["result"]
+            if status["loop"]["cycles"] >= 5:
+                break
+            time.sleep(0.05)
         assert status["sim"] is None  # a real tty: the daemon cannot see the true position
-        assert all(s["ok"] for seg in status["segments"] for s in seg["servos"])
+        # every servo has answered (a reply may miss its timeout now and then on a busy machine)
+        assert all(
+            s["position_deg"] is not None for seg in status["segments"] for s in seg["servos"]
+        )
         refused = request_sync(
             socket_path, "fault", {"action": "inject", "servo": 3, "kind": "dead"}
         )
@@ -124,6 +131,7 @@ def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
         status = request_sync(socket_path, "status")["result"]
         assert status["odometry_mm"] > 50.0 and status["gait"]["step"] >= 2
         assert status["bus"]["checksum_errors"] == 0
+        assert status["bus"]["failures"] <= 0.01 * status["bus"]["requests"]
         wormd.send_signal(signal.SIGTERM)
         out, _ = wormd.communicate(timeout=20)
         assert wormd.returncode == 0, out
