@@ -663,8 +663,8 @@ class Runtime:
             segments.append(
                 {
                     "index": seg.index,
-                    "health": "ok",
-                    "reason": None,
+                    "health": seg.health,
+                    "reason": seg.reason,
                     "gripping": seg.gripping,
                     "angle_deg": None if math.isnan(seg.angle_deg) else round(seg.angle_deg, 2),
                     "current_ma": None if math.isnan(seg.current_ma) else round(seg.current_ma, 0),

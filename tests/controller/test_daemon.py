@@ -353,3 +353,27 @@ async def test_a_corrupt_gait_file_is_reported_and_ignored(short_dir):
         names = [g["name"] for g in (await call(path, "gaits"))["gaits"]]
         assert "learned-012345" not in names
         await call(path, "walk")  # and the daemon works as ever
+
+
+@pytest.mark.parametrize(("mode", "torque"), [("hold", TorqueMode.ON), ("relax", TorqueMode.OFF)])
+async def test_the_safe_stop_at_sigterm_holds_or_relaxes_per_config(short_dir, mode, torque):
+    robot = robot_on()
+    config = make_config(short_dir, f"e2e-stop-{mode}", safety={"on_shutdown": mode})
+    async with running(config, robot) as (path, _task):
+        await walk_for(path, 1.0)
+    # running() sent SIGTERM and saw exit status 0
+    assert all(s.torque_mode is torque for s in robot.servo_states())
+
+
+async def test_a_silent_servo_makes_its_segment_suspect_with_the_reason(short_dir):
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-health"), robot) as (path, _task):
+        await call(path, "fault", action="inject", servo=10, kind="dead")
+        await asyncio.sleep(0.5)
+        segments = (await call(path, "status"))["segments"]
+        assert segments[2]["health"] == "suspect"
+        assert "servo 10: no reply" in segments[2]["reason"]
+        assert all(seg["health"] == "ok" for k, seg in enumerate(segments) if k != 2)
+        await call(path, "fault", action="clear")
+        await asyncio.sleep(0.5)
+        assert (await call(path, "status"))["segments"][2]["health"] == "ok"
