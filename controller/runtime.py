@@ -694,7 +694,7 @@ class Runtime:
             "odometry_mm": round(self.odometer.distance_mm, 2),
             "speed_mm_per_s": self.speed_mm_per_s(),
             "sim": sim,
-            "loop": self.stats.as_dict() | {"wire_time_s": round(self.wire_time_s, 6)},
+            "loop": self.stats.as_dict() | {"wire_time_ms": round(1000 * self.wire_time_s, 3)},
             "bus": counters,
         }
 
