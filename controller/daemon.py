@@ -194,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(config.logging.level, config.logging.format)
     try:
         return asyncio.run(run(config))
+    except ConfigError as exc:  # found only once the robot's gaits are known
+        print(f"wormd: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except WormdError as exc:
         log.error("fatal", error=str(exc))
         print(f"wormd: {exc}", file=sys.stderr)

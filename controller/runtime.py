@@ -41,6 +41,7 @@ from controller.config import (
     cycle_wire_time_s,
     health_read_fields,
 )
+from controller.errors import ConfigError
 from controller.gait import StepExecutor, StepSettings, builtin_gaits
 from controller.learn import (
     DEFAULT_BUDGET_S,
@@ -249,6 +250,11 @@ class Runtime:
         self.gaits: dict[str, Gait] = dict(gaits or builtin_gaits(n))
         stored, self.state_errors = load_stored_gaits(settings.state_dir, settings.params)
         self.gaits.update(stored)
+        if settings.default_gait not in self.gaits:
+            raise ConfigError(
+                f"config key gait.default: unknown gait {settings.default_gait!r} "
+                f"(gaits: {', '.join(sorted(self.gaits))})"
+            )
         self.learn_job: LearnJob | None = None
         self._learn_task: asyncio.Task[LearnJob] | None = None
         self.state = State.IDLE

@@ -34,6 +34,25 @@ def test_a_bad_config_is_one_line_and_exit_status_2(tmp_path, capsys):
     assert "grip.treshold_ma" in err and "current_threshold_ma" in err
 
 
+def test_an_unknown_default_gait_is_a_config_error(short_dir, capsys):
+    config = short_dir / "wormd.yaml"
+    config.write_text("gait:\n  default: moonwalk\n")
+    status = daemon.main(
+        [
+            "--config",
+            str(config),
+            "--sim",
+            "--socket",
+            str(short_dir / "s.sock"),
+            "--state-dir",
+            str(short_dir / "state"),
+        ]
+    )
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "config key gait.default: unknown gait 'moonwalk'" in err and "two-motion" in err
+
+
 def test_a_missing_config_file(tmp_path, capsys):
     assert daemon.main(["--config", str(tmp_path / "nope.yaml")]) == 2
     err = capsys.readouterr().err
