@@ -59,9 +59,11 @@ __all__ = [
     "Config",
     "GaitConfig",
     "GripConfig",
+    "HealthConfig",
     "LoggingConfig",
     "LoopConfig",
     "ModelConfig",
+    "RelearnConfig",
     "RobotConfig",
     "SafetyConfig",
     "ServoCalibration",
@@ -730,6 +732,72 @@ class SafetyConfig(_Section):
 
 
 @dataclass(frozen=True)
+class HealthConfig(_Section):
+    """When a servo or segment counts as failed (see ``controller.health``)."""
+
+    dead_missed_cycles: int = field(
+        default=3, metadata=_spec("replies missed in a row that fail a servo", low=1)
+    )
+    window_cycles: int = field(
+        default=50, metadata=_spec("cycles over which lost replies are counted", low=2)
+    )
+    intermittent_fail_fraction: float = field(
+        default=0.2,
+        metadata=_spec(
+            "fraction of lost replies in the window that fails a servo",
+            low=0.0,
+            low_open=True,
+            high=1.0,
+        ),
+    )
+    stuck_deg: float = field(
+        default=10.0,
+        metadata=_spec(
+            "a servo this far from its siblings' angle (or a segment from its "
+            "goal while contracting) is not moving",
+            low=0.0,
+            low_open=True,
+        ),
+    )
+    stuck_cycles: int = field(default=3, metadata=_spec("cycles of that before the verdict", low=1))
+    weak_ratio: float = field(
+        default=0.7,
+        metadata=_spec(
+            "a pressing servo's load current below this fraction of its siblings' is weak",
+            low=0.0,
+            low_open=True,
+            high=1.0,
+        ),
+    )
+    press_min_load_ma: float = field(
+        default=300.0,
+        metadata=_spec("siblings' load current above which a weak verdict is possible", low=0.0),
+    )
+    limit_margin_deg: float = field(
+        default=12.0,
+        metadata=_spec(
+            "a segment opening to the limit without load fails only if the others "
+            "find the wall this far inside its reach",
+            low=0.0,
+        ),
+    )
+    step_evidence: int = field(
+        default=2, metadata=_spec("steps of grip evidence that fail a segment", low=1)
+    )
+
+
+@dataclass(frozen=True)
+class RelearnConfig(_Section):
+    """Relearning a gait when a segment fails (``controller.learn``)."""
+
+    enabled: bool = field(default=True, metadata=_spec("relearn and walk on after a failure"))
+    budget_s: float = field(
+        default=60.0,
+        metadata=_spec("longest a relearning run may take", low=0.0, low_open=True),
+    )
+
+
+@dataclass(frozen=True)
 class SocketConfig(_Section):
     """The Unix socket of the JSON-lines API."""
 
@@ -827,6 +895,10 @@ class Config(_Section):
     grip: GripConfig = field(default_factory=GripConfig, metadata=_spec("grip sensing"))
     gait: GaitConfig = field(default_factory=GaitConfig, metadata=_spec("gait execution"))
     safety: SafetyConfig = field(default_factory=SafetyConfig, metadata=_spec("safe states"))
+    health: HealthConfig = field(default_factory=HealthConfig, metadata=_spec("failure detection"))
+    relearn: RelearnConfig = field(
+        default_factory=RelearnConfig, metadata=_spec("relearning after a failure")
+    )
     socket: SocketConfig = field(default_factory=SocketConfig, metadata=_spec("the socket API"))
     logging: LoggingConfig = field(default_factory=LoggingConfig, metadata=_spec("logging"))
     model: ModelConfig = field(

@@ -179,6 +179,11 @@ class StepExecutor:
         return [step.goal_deg for step in self._steps]
 
     @property
+    def grip_targets(self) -> list[bool]:
+        """Per segment: whether this step is to press it on the wall."""
+        return [step.gripping_target for step in self._steps] or [False] * self.n_segments
+
+    @property
     def phases(self) -> list[str]:
         return [step.phase.value for step in self._steps]
 

@@ -42,6 +42,21 @@ DEFAULT_BUDGET_S = 120.0
 WORKER_NICE = 10
 
 
+#: The relearning budget (trials, steps per trial) per number of working segments: the budgets
+#: that reach the learning benchmark's targets (bench/learning.py, EXPERIMENTS.md).
+RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
+    3: (3000, 40),
+    4: (10_000, 80),
+    5: (45_000, 140),
+    6: (45_000, 140),
+}
+
+
+def relearn_budget(working_segments: int) -> tuple[int, int]:
+    """(trials, steps) for relearning over ``working_segments``."""
+    return RELEARN_BUDGETS.get(working_segments, (DEFAULT_TRIALS, DEFAULT_STEPS))
+
+
 def mask_name(working: Sequence[int]) -> str:
     return "".join(str(k) for k in working)
 

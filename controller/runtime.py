@@ -37,18 +37,23 @@ from controller import protocol as proto
 from controller.bus import Bus, ReadPlan
 from controller.config import (
     Config,
+    HealthConfig,
+    RelearnConfig,
     control_period_s,
     cycle_wire_time_s,
     health_read_fields,
 )
 from controller.errors import ConfigError
-from controller.gait import StepExecutor, StepSettings, builtin_gaits
+from controller.gait import Phase, StepExecutor, StepSettings, builtin_gaits
+from controller.health import CORRUPT, MISS, OK, Failure, HealthMonitor
 from controller.learn import (
     DEFAULT_BUDGET_S,
     DEFAULT_STEPS,
     DEFAULT_TRIALS,
     LearnJob,
+    gait_name,
     load_stored_gaits,
+    relearn_budget,
     run_learn_job,
 )
 from controller.odometry import Odometer
@@ -147,8 +152,11 @@ class RuntimeSettings:
     step_timeout_s: float
     tolerance_deg: float
     on_shutdown: str
+    failed_segment_mode: str  # torque_off or brake
     telemetry_hz: float
     state_dir: Path
+    health: HealthConfig
+    relearn: RelearnConfig
 
     @staticmethod
     def model_params(config: Config) -> RobotParams:
@@ -194,6 +202,9 @@ class RuntimeSettings:
             step_timeout_s=config.gait.step_timeout_s,
             tolerance_deg=config.gait.arrive_tolerance_deg,
             on_shutdown=config.safety.on_shutdown,
+            failed_segment_mode=config.safety.failed_segment,
+            health=config.health,
+            relearn=config.relearn,
             telemetry_hz=config.socket.telemetry_hz,
             state_dir=Path(config.state_dir) if config.state_dir else default_state_dir(),
         )
@@ -257,6 +268,16 @@ class Runtime:
             )
         self.learn_job: LearnJob | None = None
         self._learn_task: asyncio.Task[LearnJob] | None = None
+        self.health = HealthMonitor(
+            self.servo_map,
+            settings.health,
+            geometry.max_angle_deg,
+            settings.params.servo.idle_current_ma,
+        )
+        self.failure_log: list[dict[str, Any]] = []
+        self._pending_failures: list[Failure] = []
+        self._resume_walking = False
+        self.resumes: list[dict[str, Any]] = []
         self.state = State.IDLE
         self.reason: str | None = None
         self.working: tuple[int, ...] = tuple(range(n))
@@ -385,15 +406,33 @@ class Runtime:
         if every > 0 and self.stats.cycles % every == 0:
             whole = ids[self._full_cursor % len(ids)]
             self._full_cursor += 1
+        health = self.health
         for sid in ids:
-            values, flags = await self.bus.read(sid, self.full_plan if sid == whole else self.plan)
-            self._reading_of[sid].update(values, int(flags))
+            plan = self.full_plan if sid == whole else self.plan
+            result = await self.bus.transact(plan.request(sid))
+            reply = result.reply
+            if reply is not None:
+                self._reading_of[sid].update(reply.fields(), int(reply.status))
+                health.observe_read(sid, OK, int(reply.status))
+            else:
+                self._reading_of[sid].update(None)
+                health.observe_read(sid, MISS if result.error == "timeout" else CORRUPT)
         for segment in self.segments:
             segment.refresh(self.servo_map)
         angles = [seg.angle_deg for seg in self.segments]
         grips = [seg.gripping for seg in self.segments]
         self.odometer.update(angles, [seg.current_ma for seg in self.segments], grips)
+        phases = self.executor.phases
+        stepping = self.state is State.WALKING and len(phases) == self.n_segments
+        pressing = [stepping and phase == Phase.GRIPPED.value for phase in phases] or [
+            False
+        ] * self.n_segments
+        commanded = self.goal_angles if self.torque_on else None
+        self._pending_failures += health.end_cycle(self.segments, commanded, pressing, now_s)
         self._advance(now_s, angles, grips)
+        if self._pending_failures:
+            failures, self._pending_failures = self._pending_failures, []
+            await self._react(failures)
 
     def _advance(self, now_s: float, angles: list[float], grips: list[bool]) -> None:
         """The state machine's per-cycle work: steps of the gait, or relaxing."""
@@ -406,6 +445,12 @@ class Runtime:
                     executor.timed_out = False
                 finished = self._walk_steps_started > 0
                 if finished:
+                    self._pending_failures += self.health.end_step(
+                        self.segments,
+                        executor.grip_targets,
+                        [phase == Phase.GRIPPED.value for phase in executor.phases],
+                        self.odometer.contact_deg,
+                    )
                     self.steps_done += 1
                     if self.steps_left is not None:
                         self.steps_left -= 1
@@ -422,6 +467,103 @@ class Runtime:
             if executor.done:
                 self._relaxing = False
                 log.info("relaxed")
+
+    async def _react(self, failures: list[Failure]) -> None:
+        """A segment failed: make it passive, then relearn over the rest, or stop (ranked)."""
+        mode = (
+            proto.TorqueMode.BRAKE
+            if self.settings.failed_segment_mode == "brake"
+            else proto.TorqueMode.OFF
+        )
+        for failure in failures:
+            record = failure.as_dict() | {"state": self.state.value}
+            self.failure_log.append(record)
+            log.error("segment_failed", **record)
+            await self.bus.write_register(
+                self.servo_map.ids[failure.segment], "torque_enable", int(mode)
+            )
+        self.working = tuple(k for k in range(self.n_segments) if not self.health.failed(k))
+        self.executor.active = self.working
+        if len(self.working) < MIN_WORKING_SEGMENTS:
+            self.state = State.IMMOBILE
+            failed = ", ".join(
+                f"{k} ({self.health.failures[k].kind})" for k in sorted(self.health.failures)
+            )
+            self.reason = (
+                f"only {len(self.working)} segments work ({', '.join(map(str, self.working))}); "
+                f"peristalsis needs {MIN_WORKING_SEGMENTS}. Failed: {failed}"
+            )
+            self._cancel_learning()
+            log.error("immobile", reason=self.reason)
+            if self.notifier is not None:
+                self.notifier.status(f"immobile: {self.reason}")
+            return
+        if self.state in (State.WALKING, State.HOLDING, State.RELEARNING):
+            if self.state is not State.RELEARNING:
+                self._resume_walking = self.state is State.WALKING
+            self._stop_after_step = False
+            await self._relearn()
+
+    async def _relearn(self) -> None:
+        """Walk on over the working segments: a stored gait at once, else learn one."""
+        name = gait_name(self.working)
+        self._cancel_learning()
+        if name in self.gaits:
+            self._resume(name, "stored")
+            return
+        if not self.settings.relearn.enabled:
+            self.state = State.HOLDING
+            self.reason = "a segment failed and relearning is off (relearn.enabled)"
+            return
+        self.state = State.RELEARNING
+        self.reason = f"learning a gait over segments {', '.join(map(str, self.working))}"
+        trials, steps = relearn_budget(len(self.working))
+        job = LearnJob(self.working, trials, steps, self.settings.relearn.budget_s)
+        self.learn_job = job
+        working = self.working
+
+        def finished(task: asyncio.Task[LearnJob]) -> None:
+            if task.cancelled():
+                return
+            if job.gait is not None:
+                self.gaits[job.gait.name] = job.gait
+                if self.state is State.RELEARNING and self.working == working:
+                    self._resume(job.gait.name, "learned")
+            elif self.state is State.RELEARNING and self.working == working:
+                self.state = State.HOLDING
+                self.reason = job.message
+
+        self._learn_task = asyncio.create_task(
+            run_learn_job(job, self.settings.params, self.settings.state_dir), name="relearn"
+        )
+        self._learn_task.add_done_callback(finished)
+        log.warning("relearning", working=list(working), trials=trials, steps=steps)
+
+    def _cancel_learning(self) -> None:
+        if self._learn_task is not None and not self._learn_task.done():
+            self._learn_task.cancel()
+            if self.learn_job is not None:
+                self.learn_job.state = "cancelled"
+
+    def _resume(self, name: str, source: str) -> None:
+        self.gait = self.gaits[name]
+        self.gait_name = name
+        self.step_index = 0
+        self.executor.done = True
+        self._walk_steps_started = 0
+        self.reason = None
+        self.state = State.WALKING if self._resume_walking else State.HOLDING
+        if self.state is State.WALKING:
+            self._walk_started = (asyncio.get_running_loop().time(), self.odometer.distance_mm)
+        record = {
+            "gait": name,
+            "source": source,
+            "working_segments": list(self.working),
+            "at_s": round(asyncio.get_running_loop().time(), 3),
+            "cycle": self.health.cycle,
+        }
+        self.resumes.append(record)
+        log.warning("resumed", **record)
 
     def _enter_holding(self) -> None:
         self.state = State.HOLDING
@@ -459,7 +601,7 @@ class Runtime:
 
     # ------------------------------------------------------------------------- commands
 
-    COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault")
+    COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault", "health")
 
     async def handle(self, cmd: str, args: dict[str, Any]) -> Any:
         handler = getattr(self, f"_cmd_{cmd}", None)
@@ -558,6 +700,31 @@ class Runtime:
             self.state = State.IDLE
         self._stop_after_step = False
         return {"state": self.state.value, "detail": f"moving every segment to {REST_DEG} deg"}
+
+    async def _cmd_health(self, args: dict[str, Any]) -> dict[str, Any]:
+        """``{"action": "clear", ["segment": k]}``: unlatch failures (after a repair)."""
+        self._check_args(args, {"action": (str,), "segment": (int,)})
+        if args.get("action") != "clear":
+            raise CommandError("bad_args", f"action must be 'clear', got {args.get('action')!r}")
+        segment = args.get("segment")
+        if segment is not None and not 0 <= segment < self.n_segments:
+            raise CommandError(
+                "bad_args", f"segment must be 0..{self.n_segments - 1}, got {segment}"
+            )
+        cleared = self.health.clear(segment)
+        if cleared:
+            await self.bus.write_register(
+                [sid for k in cleared for sid in self.servo_map.ids[k]],
+                "torque_enable",
+                int(proto.TorqueMode.ON if self.torque_on else proto.TorqueMode.OFF),
+            )
+            self.working = tuple(k for k in range(self.n_segments) if not self.health.failed(k))
+            self.executor.active = self.working
+            if self.state is State.IMMOBILE and len(self.working) >= MIN_WORKING_SEGMENTS:
+                self.state = State.HOLDING
+                self.reason = None
+            log.warning("failures_cleared", segments=cleared)
+        return {"cleared": cleared, "working_segments": list(self.working)}
 
     async def _cmd_learn(self, args: dict[str, Any]) -> dict[str, Any]:
         """Learn a gait over the working segments in a worker process (see controller.learn)."""
@@ -669,8 +836,8 @@ class Runtime:
             segments.append(
                 {
                     "index": seg.index,
-                    "health": seg.health,
-                    "reason": seg.reason,
+                    "health": self.health.health(seg.index)[0],
+                    "reason": self.health.health(seg.index)[1],
                     "gripping": seg.gripping,
                     "angle_deg": None if math.isnan(seg.angle_deg) else round(seg.angle_deg, 2),
                     "current_ma": None if math.isnan(seg.current_ma) else round(seg.current_ma, 0),
@@ -696,6 +863,8 @@ class Runtime:
             },
             "torque": "on" if self.torque_on else "off",
             "learning": None if self.learn_job is None else self.learn_job.as_dict(),
+            "failures": self.failure_log,
+            "resumes": self.resumes,
             "gait_files_ignored": self.state_errors,
             "odometry_mm": round(self.odometer.distance_mm, 2),
             "speed_mm_per_s": self.speed_mm_per_s(),

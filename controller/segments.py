@@ -6,11 +6,6 @@ from the config: ``position = sign * theta / 2 + offset`` (A joints +theta/2, C 
 mirrored on the far side). The segment's measured angle is the mean of what its answering servos
 imply; a servo that did not answer this cycle keeps its last reading, marked stale.
 
-Health, for now from the replies alone: a segment is *suspect* while one of its servos has missed
-``SUSPECT_MISSED_CYCLES`` replies in a row or reports an alarm in its status flags (temperature
-alarm, temperature error: torque off, bad packet), with the reason; otherwise *ok*. Judging a
-segment *failed* (latched) and reacting to it belongs to the fault-tolerance layer.
-
 Gripping is sensed as the paper does, from current: a segment grips when the mean current of its
 servos has been above the grip threshold for ``confirm_cycles`` consecutive readings, and stops
 gripping when it falls below the (lower) release current: hysteresis, so a current hovering at
@@ -23,13 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from controller.protocol import ReplyFlag
 from sim.params import SERVOS_PER_SEGMENT
-
-#: Consecutive cycles without a reply after which a servo makes its segment suspect.
-SUSPECT_MISSED_CYCLES = 3
-#: Reply flags that make a servo's segment suspect.
-ALARM_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.TEMPERATURE_ERROR | ReplyFlag.BAD_PACKET
 
 #: The default sign per position in a segment: near A, near C, far A, far C.
 DEFAULT_SIGNS: tuple[int, int, int, int] = (1, -1, -1, 1)
@@ -205,8 +194,6 @@ class Segment:
     grip: GripSensor
     angle_deg: float = math.nan
     current_ma: float = math.nan
-    health: str = "ok"  # "ok" or "suspect" here; see the module docstring
-    reason: str | None = None
 
     def refresh(self, servo_map: ServoMap) -> None:
         """Angle and mean current from the servos' latest readings."""
@@ -220,16 +207,6 @@ class Segment:
         currents = [s.current_ma for s in self.servos if s.ok and not math.isnan(s.current_ma)]
         self.current_ma = sum(currents) / len(currents) if currents else math.nan
         self.grip.update(self.current_ma)
-        reasons = []
-        for servo in self.servos:
-            if servo.missed >= SUSPECT_MISSED_CYCLES:
-                reasons.append(f"servo {servo.servo_id}: no reply for {servo.missed} cycles")
-            alarms = ReplyFlag(servo.flags) & ALARM_FLAGS
-            if servo.ok and alarms:
-                names = "|".join(flag.name or "?" for flag in ReplyFlag if flag & alarms)
-                reasons.append(f"servo {servo.servo_id}: status flags {names}")
-        self.health = "suspect" if reasons else "ok"
-        self.reason = "; ".join(reasons) or None
 
     @property
     def gripping(self) -> bool:

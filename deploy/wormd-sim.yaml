@@ -51,6 +51,21 @@ safety:
   on_shutdown: hold             # what SIGTERM leaves the robot doing: hold or relax
   failed_segment: torque_off    # a failed segment's servos: torque_off or brake
 
+health:                         # when a servo or segment counts as failed (controller/health.py)
+  dead_missed_cycles: 3         # replies missed in a row that fail a servo
+  window_cycles: 50             # cycles over which lost replies are counted
+  intermittent_fail_fraction: 0.2  # lost replies in the window that fail a servo
+  stuck_deg: 10.0               # this far from its siblings (or a contracting segment from its goal)
+  stuck_cycles: 3               # cycles of that before the verdict
+  weak_ratio: 0.7               # pressing with less than this of its siblings' load current: weak
+  press_min_load_ma: 300.0      # siblings' load current above which that verdict is possible
+  limit_margin_deg: 12.0        # opened to the limit unloaded, the wall this far inside reach: broken
+  step_evidence: 2              # steps of grip evidence that fail a segment
+
+relearn:
+  enabled: true                 # relearn a gait over the working segments after a failure
+  budget_s: 60.0                # longest a relearning run may take
+
 socket:
   path: null                    # the API's Unix socket; null: the daemon's default
   mode: 0660                    # socket file permissions, octal (YAML reads 0660 as 432; or "0660")

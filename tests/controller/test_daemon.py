@@ -365,15 +365,23 @@ async def test_the_safe_stop_at_sigterm_holds_or_relaxes_per_config(short_dir, m
     assert all(s.torque_mode is torque for s in robot.servo_states())
 
 
-async def test_a_silent_servo_makes_its_segment_suspect_with_the_reason(short_dir):
+async def test_a_dead_servo_fails_its_segment_until_cleared(short_dir):
     robot = robot_on()
     async with running(make_config(short_dir, "e2e-health"), robot) as (path, _task):
         await call(path, "fault", action="inject", servo=10, kind="dead")
         await asyncio.sleep(0.5)
-        segments = (await call(path, "status"))["segments"]
-        assert segments[2]["health"] == "suspect"
-        assert "servo 10: no reply" in segments[2]["reason"]
+        status = await call(path, "status")
+        segments = status["segments"]
+        assert segments[2]["health"] == "failed"
+        assert segments[2]["reason"] == "servo 10: no reply for 3 cycles"
         assert all(seg["health"] == "ok" for k, seg in enumerate(segments) if k != 2)
+        assert status["working_segments"] == [0, 1, 3, 4, 5]
+        (failure,) = status["failures"]
+        assert failure["kind"] == "no_reply" and failure["servos"] == [10]
         await call(path, "fault", action="clear")
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(0.3)
+        status = await call(path, "status")
+        assert status["segments"][2]["health"] == "failed"  # latched until cleared
+        cleared = await call(path, "health", action="clear", segment=2)
+        assert cleared == {"cleared": [2], "working_segments": [0, 1, 2, 3, 4, 5]}
         assert (await call(path, "status"))["segments"][2]["health"] == "ok"

@@ -93,28 +93,3 @@ def test_a_reading_reports_unknowns_as_null():
     report = reading.as_dict()
     assert report["position_deg"] == 12.35 and report["temperature_c"] == 31.0
     assert report["current_ma"] is None and report["flags"] == 0x80 and report["ok"]
-
-
-def test_health_is_suspect_with_the_reason_while_a_servo_is_silent_or_alarmed():
-    servo_map = ServoMap.default(1)
-    (segment,) = make_segments(servo_map, 250.0, 180.0, 1)
-    values = {"present_position": 10.0, "present_current": 50.0}
-    for reading in segment.servos:
-        reading.update(values)
-    segment.refresh(servo_map)
-    assert health_of(segment) == ("ok", None)
-    for _ in range(3):
-        segment.servos[2].update(None)
-    segment.refresh(servo_map)
-    assert health_of(segment) == ("suspect", "servo 3: no reply for 3 cycles")
-    segment.servos[2].update(values)
-    segment.servos[0].update(values, flags=0x20)
-    segment.refresh(servo_map)
-    assert health_of(segment) == ("suspect", "servo 1: status flags TEMPERATURE_ALARM")
-    segment.servos[0].update(values, flags=0)
-    segment.refresh(servo_map)
-    assert health_of(segment) == ("ok", None)
-
-
-def health_of(segment) -> tuple[str, str | None]:
-    return segment.health, segment.reason  # a call: mypy would keep an assert's narrowing

@@ -1,0 +1,348 @@
+"""Which servos and segments still work: evidence from replies, positions and currents.
+
+Evidence per servo, every cycle:
+
+* **Replies.** A read that ends in a timeout (nothing came back, after the bus's retries) is a
+  *miss*; a corrupted reply is the line's fault, not the servo's, and is not counted against it
+  (line noise must not fail a segment). ``dead_missed_cycles`` misses in a row: failed, "no
+  reply". More than ``intermittent_fail_fraction`` of the last ``window_cycles`` reads missed:
+  failed, "drops replies"; any miss in the window: suspect.
+* **Status flags.** TEMPERATURE_ERROR (the servo switched its torque off): failed at once,
+  "overheated"; TEMPERATURE_ALARM or BAD_PACKET: suspect.
+* **Position against its siblings.** The four servos of a segment imply one angle. A servo whose
+  implied angle stays more than ``stuck_deg`` from the median of its segment's others for
+  ``stuck_cycles`` cycles: failed, "stuck". A whole segment commanded to contract by more than
+  ``stuck_deg`` that does not move for ``stuck_cycles`` cycles: failed, "does not move" (no wall
+  stops a contraction; an expansion may be stopped by the wall, which is a grip).
+
+Evidence per segment, at the end of each step in which it was to grip (pressing on the wall is
+gripping, not a fault: the currents are judged against what the press explains):
+
+* It opened to the mechanical limit without any load current, while the other segments find the
+  wall well inside its reach: "cannot press" (a broken link).
+* Pressing, one servo's load current (above idle) is below ``weak_ratio`` of its siblings'
+  median: that servo is "weak".
+
+``step_evidence`` such steps (consecutive for the segment) fail it. A segment with a failed servo
+is failed. Failures latch until ``clear``; a suspect segment is ok again after ``window_cycles``
+clean cycles.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from controller.config import HealthConfig
+from controller.protocol import ReplyFlag
+from controller.segments import Segment, ServoMap
+
+#: What a read can end in.
+OK, MISS, CORRUPT = "ok", "miss", "corrupt"
+SUSPECT_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.BAD_PACKET
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A latched failure of one segment (and the servos that caused it, if any)."""
+
+    segment: int
+    servos: tuple[int, ...]
+    kind: str  # no_reply, drops_replies, overheated, stuck, does_not_move, cannot_press, weak
+    reason: str
+    cycle: int
+    step: int
+    at_s: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "segment": self.segment,
+            "servos": list(self.servos),
+            "kind": self.kind,
+            "reason": self.reason,
+            "cycle": self.cycle,
+            "step": self.step,
+            "at_s": round(self.at_s, 3),
+        }
+
+
+@dataclass
+class _ServoEvidence:
+    missed_in_row: int = 0
+    window: collections.deque[bool] = field(default_factory=lambda: collections.deque(maxlen=50))
+    off_siblings: int = 0
+    flags: int = 0
+    load_ma: list[float] = field(default_factory=list)  # while pressing, this step
+    weak_steps: int = 0
+
+
+@dataclass
+class _SegmentEvidence:
+    still: int = 0
+    last_deg: float = math.nan
+    unpressed_steps: int = 0
+    clean_cycles: int = 0
+    suspect_reason: str | None = None
+
+
+class HealthMonitor:
+    """Judges every servo and segment from the evidence the runtime feeds it."""
+
+    def __init__(
+        self,
+        servo_map: ServoMap,
+        settings: HealthConfig,
+        max_angle_deg: float,
+        idle_current_ma: float,
+    ) -> None:
+        self.idle_current_ma = idle_current_ma
+        self.servo_map = servo_map
+        self.settings = settings
+        self.max_angle_deg = max_angle_deg
+        self._servo = {
+            sid: _ServoEvidence(window=collections.deque(maxlen=settings.window_cycles))
+            for sid in servo_map.all_ids
+        }
+        self._segment = [_SegmentEvidence() for _ in servo_map.ids]
+        self.failures: dict[int, Failure] = {}
+        self.cycle = 0
+        self.step = 0
+        self.now_s = 0.0
+
+    # ------------------------------------------------------------------------- queries
+
+    def failed(self, segment: int) -> bool:
+        return segment in self.failures
+
+    def health(self, segment: int) -> tuple[str, str | None]:
+        failure = self.failures.get(segment)
+        if failure is not None:
+            return "failed", failure.reason
+        reason = self._segment[segment].suspect_reason
+        return ("suspect", reason) if reason else ("ok", None)
+
+    def clear(self, segment: int | None = None) -> list[int]:
+        """Unlatch failures (all, or one segment's); returns the segments cleared."""
+        cleared = [k for k in self.failures if segment is None or k == segment]
+        for k in cleared:
+            del self.failures[k]
+            self._segment[k] = _SegmentEvidence()
+            for sid in self.servo_map.ids[k]:
+                self._servo[sid] = _ServoEvidence(
+                    window=collections.deque(maxlen=self.settings.window_cycles)
+                )
+        return cleared
+
+    # ------------------------------------------------------------------------- evidence
+
+    def observe_read(self, servo_id: int, outcome: str, flags: int = 0) -> None:
+        """One read of one servo this cycle: OK, MISS (timeout) or CORRUPT (the line)."""
+        evidence = self._servo[servo_id]
+        if outcome == CORRUPT:
+            return
+        missed = outcome == MISS
+        evidence.window.append(missed)
+        evidence.missed_in_row = evidence.missed_in_row + 1 if missed else 0
+        if not missed:
+            evidence.flags = int(flags)
+
+    def end_cycle(
+        self,
+        segments: Sequence[Segment],
+        goals_deg: Sequence[float] | None,
+        pressing: Sequence[bool],
+        now_s: float,
+    ) -> list[Failure]:
+        """Judge after a cycle's reads; returns the failures found this cycle."""
+        self.cycle += 1
+        self.now_s = now_s
+        s = self.settings
+        found: list[Failure] = []
+        for k, segment in enumerate(segments):
+            if k in self.failures:
+                continue
+            suspect: list[str] = []
+            for servo in segment.servos:
+                ev = self._servo[servo.servo_id]
+                misses = sum(ev.window)
+                if ev.missed_in_row >= s.dead_missed_cycles:
+                    found.append(
+                        self._fail(
+                            k,
+                            (servo.servo_id,),
+                            "no_reply",
+                            f"servo {servo.servo_id}: no reply for {ev.missed_in_row} cycles",
+                        )
+                    )
+                    break
+                if len(
+                    ev.window
+                ) >= s.window_cycles // 2 and misses > s.intermittent_fail_fraction * len(
+                    ev.window
+                ):
+                    found.append(
+                        self._fail(
+                            k,
+                            (servo.servo_id,),
+                            "drops_replies",
+                            f"servo {servo.servo_id}: {misses} of its last {len(ev.window)} "
+                            "replies missing",
+                        )
+                    )
+                    break
+                flags = ReplyFlag(ev.flags)
+                if flags & ReplyFlag.TEMPERATURE_ERROR:
+                    found.append(
+                        self._fail(
+                            k,
+                            (servo.servo_id,),
+                            "overheated",
+                            f"servo {servo.servo_id}: overheated, its torque is off "
+                            f"({servo.temperature_c:.0f} C when last read)",
+                        )
+                    )
+                    break
+                if misses:
+                    suspect.append(f"servo {servo.servo_id}: {misses} replies missing lately")
+                if flags & SUSPECT_FLAGS:
+                    names = "|".join(f.name or "?" for f in ReplyFlag if f & flags & SUSPECT_FLAGS)
+                    suspect.append(f"servo {servo.servo_id}: status flags {names}")
+                if pressing[k] and servo.ok and not math.isnan(servo.current_ma):
+                    ev.load_ma.append(servo.current_ma - self.idle_current_ma)
+            if k in self.failures:
+                continue
+            stuck = self._stuck(k, segment, goals_deg)
+            if stuck is not None:
+                found.append(stuck)
+                continue
+            seg_ev = self._segment[k]
+            if suspect:
+                seg_ev.suspect_reason = "; ".join(suspect)
+                seg_ev.clean_cycles = 0
+            elif seg_ev.suspect_reason is not None:
+                seg_ev.clean_cycles += 1
+                if seg_ev.clean_cycles >= s.window_cycles:
+                    seg_ev.suspect_reason = None
+        return found
+
+    def _stuck(self, k: int, segment: Segment, goals_deg: Sequence[float] | None) -> Failure | None:
+        s = self.settings
+        fresh = [r for r in segment.servos if r.ok and not math.isnan(r.position_deg)]
+        implied = {
+            r.servo_id: self.servo_map.servo_angle_deg(r.servo_id, r.position_deg) for r in fresh
+        }
+        if len(implied) >= 3:
+            for sid, angle in implied.items():
+                others = [a for other, a in implied.items() if other != sid]
+                ev = self._servo[sid]
+                if abs(angle - statistics.median(others)) > s.stuck_deg:
+                    ev.off_siblings += 1
+                    if ev.off_siblings >= s.stuck_cycles:
+                        return self._fail(
+                            k,
+                            (sid,),
+                            "stuck",
+                            f"servo {sid}: stuck at {angle:.0f} deg of segment angle while its "
+                            f"segment is at {statistics.median(others):.0f} deg",
+                        )
+                else:
+                    ev.off_siblings = 0
+        seg_ev = self._segment[k]
+        angle = segment.angle_deg
+        if goals_deg is not None and not math.isnan(angle):
+            moved = math.isnan(seg_ev.last_deg) or abs(angle - seg_ev.last_deg) > 0.5
+            contracting = goals_deg[k] < angle - s.stuck_deg
+            seg_ev.still = 0 if moved or not contracting else seg_ev.still + 1
+            seg_ev.last_deg = angle
+            if seg_ev.still >= s.stuck_cycles:
+                return self._fail(
+                    k,
+                    self.servo_map.ids[k],
+                    "does_not_move",
+                    f"segment {k}: commanded to {goals_deg[k]:.0f} deg, stays at {angle:.0f} deg",
+                )
+        return None
+
+    def end_step(
+        self,
+        segments: Sequence[Segment],
+        grip_targets: Sequence[bool],
+        gripped: Sequence[bool],
+        wall_deg: Sequence[float],
+    ) -> list[Failure]:
+        """Judge the grips of the step that ended; ``wall_deg``: each segment's contact estimate."""
+        self.step += 1
+        s = self.settings
+        found: list[Failure] = []
+        for k, segment in enumerate(segments):
+            if k in self.failures:
+                for servo in segment.servos:
+                    self._servo[servo.servo_id].load_ma.clear()
+                continue
+            seg_ev = self._segment[k]
+            if grip_targets[k]:
+                others = [w for j, w in enumerate(wall_deg) if j != k and math.isfinite(w)]
+                wall = statistics.median(others) if others else math.nan
+                at_limit = segment.angle_deg >= self.max_angle_deg - 2.0
+                unloaded = not gripped[k] and segment.current_ma < self.idle_current_ma + 100.0
+                if (
+                    at_limit
+                    and unloaded
+                    and math.isfinite(wall)
+                    and wall < self.max_angle_deg - s.limit_margin_deg
+                ):
+                    seg_ev.unpressed_steps += 1
+                    if seg_ev.unpressed_steps >= s.step_evidence:
+                        found.append(
+                            self._fail(
+                                k,
+                                self.servo_map.ids[k],
+                                "cannot_press",
+                                f"segment {k}: opened to {segment.angle_deg:.0f} deg without "
+                                f"load while the wall is at about {wall:.0f} deg (a broken link?)",
+                            )
+                        )
+                        continue
+                else:
+                    seg_ev.unpressed_steps = 0
+            weak = self._weak(k, segment)
+            if weak is not None:
+                found.append(weak)
+        for ev in self._servo.values():
+            ev.load_ma.clear()
+        return found
+
+    def _weak(self, k: int, segment: Segment) -> Failure | None:
+        s = self.settings
+        loads = {
+            r.servo_id: statistics.median(self._servo[r.servo_id].load_ma)
+            for r in segment.servos
+            if self._servo[r.servo_id].load_ma
+        }
+        if len(loads) < 3:
+            return None
+        for sid, load in loads.items():
+            others = statistics.median(v for other, v in loads.items() if other != sid)
+            ev = self._servo[sid]
+            if others >= s.press_min_load_ma:
+                if load < s.weak_ratio * others:
+                    ev.weak_steps += 1
+                    if ev.weak_steps >= s.step_evidence:
+                        return self._fail(
+                            k,
+                            (sid,),
+                            "weak",
+                            f"servo {sid}: presses with {load:.0f} mA against its siblings' "
+                            f"{others:.0f} mA (weak)",
+                        )
+                else:
+                    ev.weak_steps = 0
+        return None
+
+    def _fail(self, k: int, servos: tuple[int, ...], kind: str, reason: str) -> Failure:
+        failure = Failure(k, tuple(servos), kind, reason, self.cycle, self.step, self.now_s)
+        self.failures[k] = failure
+        return failure
