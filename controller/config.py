@@ -782,7 +782,7 @@ class HealthConfig(_Section):
         ),
     )
     step_evidence: int = field(
-        default=2, metadata=_spec("steps of grip evidence that fail a segment", low=1)
+        default=1, metadata=_spec("steps of grip evidence that fail a segment", low=1)
     )
 
 
@@ -794,6 +794,16 @@ class RelearnConfig(_Section):
     budget_s: float = field(
         default=60.0,
         metadata=_spec("longest a relearning run may take", low=0.0, low_open=True),
+    )
+    trials: int | None = field(
+        default=None,
+        metadata=_spec(
+            "trials of a relearning run; null: by the number of working segments", low=1
+        ),
+    )
+    steps: int | None = field(
+        default=None,
+        metadata=_spec("steps per trial; null: by the number of working segments", low=1),
     )
 
 

@@ -39,7 +39,11 @@ from dataclasses import dataclass, field
 from controller.config import HealthConfig
 from controller.protocol import ReplyFlag
 from controller.segments import Segment, ServoMap
+from sim.params import ServoSpec
 
+#: Cycles a pressing segment's goal and angle must have stood still before its current is
+#: judged against what the press explains (the servos' setpoints slew; the current follows).
+SETTLED_CYCLES = 2
 #: What a read can end in.
 OK, MISS, CORRUPT = "ok", "miss", "corrupt"
 SUSPECT_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.BAD_PACKET
@@ -84,6 +88,11 @@ class _SegmentEvidence:
     still: int = 0
     last_deg: float = math.nan
     unpressed_steps: int = 0
+    weak_steps: int = 0
+    last_goal_deg: float = math.nan
+    settled: int = 0  # cycles with the goal and the angle unchanged
+    expected_load_ma: list[float] = field(default_factory=list)  # pressing, settled, this step
+    settled_load_ma: list[float] = field(default_factory=list)
     clean_cycles: int = 0
     suspect_reason: str | None = None
 
@@ -96,9 +105,14 @@ class HealthMonitor:
         servo_map: ServoMap,
         settings: HealthConfig,
         max_angle_deg: float,
-        idle_current_ma: float,
+        servo_spec: ServoSpec,
     ) -> None:
-        self.idle_current_ma = idle_current_ma
+        self.idle_current_ma = servo_spec.idle_current_ma
+        self._stiffness = servo_spec.stiffness_nm_per_deg
+        self._max_torque_nm = servo_spec.max_torque_nm
+        self._ma_per_nm = (
+            servo_spec.stall_current_ma - servo_spec.idle_current_ma
+        ) / servo_spec.max_torque_nm
         self.servo_map = servo_map
         self.settings = settings
         self.max_angle_deg = max_angle_deg
@@ -212,9 +226,25 @@ class HealthMonitor:
                     suspect.append(f"servo {servo.servo_id}: status flags {names}")
                 if pressing[k] and servo.ok and not math.isnan(servo.current_ma):
                     ev.load_ma.append(servo.current_ma - self.idle_current_ma)
+            seg_ev = self._segment[k]
+            goal = goals_deg[k] if goals_deg is not None else math.nan
+            steady = (
+                abs(goal - seg_ev.last_goal_deg) < 0.5
+                and abs(segment.angle_deg - seg_ev.last_deg) < 1.0
+            )
+            seg_ev.settled = seg_ev.settled + 1 if steady else 0
+            seg_ev.last_goal_deg = goal
+            if pressing[k] and seg_ev.settled >= SETTLED_CYCLES:
+                # what the press explains once the servos have settled: the position loop's
+                # torque for the servo-angle error; and what the servos draw then
+                error_deg = max(goal - segment.angle_deg, 0.0) / 2.0
+                torque = min(self._stiffness * error_deg, self._max_torque_nm)
+                seg_ev.expected_load_ma.append(torque * self._ma_per_nm)
+                seg_ev.settled_load_ma.append(segment.current_ma - self.idle_current_ma)
             if k in self.failures:
                 continue
             stuck = self._stuck(k, segment, goals_deg)
+            self._segment[k].last_deg = segment.angle_deg
             if stuck is not None:
                 found.append(stuck)
                 continue
@@ -234,7 +264,14 @@ class HealthMonitor:
         implied = {
             r.servo_id: self.servo_map.servo_angle_deg(r.servo_id, r.position_deg) for r in fresh
         }
-        if len(implied) >= 3:
+        seg_ev = self._segment[k]
+        angle_now = segment.angle_deg
+        # reads of one segment are a few ms apart (more when one of them timed out): compare the
+        # servos only while the segment is still, so that a fast move does not look like a stuck
+        # servo
+        still = not math.isnan(seg_ev.last_deg) and abs(angle_now - seg_ev.last_deg) < 2.0
+        all_fresh = len(fresh) == len(segment.servos)
+        if len(implied) >= 3 and (still or all_fresh):
             for sid, angle in implied.items():
                 others = [a for other, a in implied.items() if other != sid]
                 ev = self._servo[sid]
@@ -250,13 +287,11 @@ class HealthMonitor:
                         )
                 else:
                     ev.off_siblings = 0
-        seg_ev = self._segment[k]
-        angle = segment.angle_deg
+        angle = angle_now
         if goals_deg is not None and not math.isnan(angle):
             moved = math.isnan(seg_ev.last_deg) or abs(angle - seg_ev.last_deg) > 0.5
             contracting = goals_deg[k] < angle - s.stuck_deg
             seg_ev.still = 0 if moved or not contracting else seg_ev.still + 1
-            seg_ev.last_deg = angle
             if seg_ev.still >= s.stuck_cycles:
                 return self._fail(
                     k,
@@ -313,6 +348,9 @@ class HealthMonitor:
                 found.append(weak)
         for ev in self._servo.values():
             ev.load_ma.clear()
+        for seg_ev in self._segment:
+            seg_ev.expected_load_ma.clear()
+            seg_ev.settled_load_ma.clear()
         return found
 
     def _weak(self, k: int, segment: Segment) -> Failure | None:
@@ -324,6 +362,22 @@ class HealthMonitor:
         }
         if len(loads) < 3:
             return None
+        seg_ev = self._segment[k]
+        expected = statistics.median(seg_ev.expected_load_ma) if seg_ev.expected_load_ma else 0.0
+        measured = statistics.median(seg_ev.settled_load_ma) if seg_ev.settled_load_ma else 0.0
+        if expected >= s.press_min_load_ma:  # the whole segment against what its press explains
+            if measured < s.weak_ratio * expected:
+                seg_ev.weak_steps += 1
+                if seg_ev.weak_steps >= s.step_evidence:
+                    return self._fail(
+                        k,
+                        self.servo_map.ids[k],
+                        "weak",
+                        f"segment {k}: presses with {measured:.0f} mA of load current where "
+                        f"its press explains {expected:.0f} mA (weak)",
+                    )
+            else:
+                seg_ev.weak_steps = 0
         for sid, load in loads.items():
             others = statistics.median(v for other, v in loads.items() if other != sid)
             ev = self._servo[sid]

@@ -42,13 +42,14 @@ DEFAULT_BUDGET_S = 120.0
 WORKER_NICE = 10
 
 
-#: The relearning budget (trials, steps per trial) per number of working segments: the budgets
-#: that reach the learning benchmark's targets (bench/learning.py, EXPERIMENTS.md).
+#: The relearning budget (trials, steps per trial) per number of working segments: a few seconds
+#: of learning on the robot's computer (the full benchmark budgets take 3-30 s); the result is
+#: never worse than the reference gaits, see ``learn_in_worker``.
 RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
     3: (3000, 40),
-    4: (10_000, 80),
-    5: (45_000, 140),
-    6: (45_000, 140),
+    4: (4000, 80),
+    5: (5000, 140),
+    6: (10_000, 140),
 }
 
 
@@ -76,10 +77,17 @@ def learn_in_worker(
     steps: int,
     seed: int,
     out_path: str,
+    keep_best: bool = False,
 ) -> dict[str, Any]:
-    """Train and save (runs in the worker process); returns the gait and its speed."""
-    from learning.mdp import GaitMDP  # noqa: PLC0415 - the worker imports what it needs
-    from learning.store import save_result  # noqa: PLC0415
+    """Train and save (runs in the worker process); returns the gait and its speed.
+
+    With ``keep_best`` the learned gait is compared in the model with the two reference gaits
+    laid onto the working segments (``learning.baselines``), and the fastest in mm per step is
+    kept: a short relearning run can then never leave the robot slower than a known gait.
+    """
+    from learning.baselines import baselines  # noqa: PLC0415 - the worker imports what it needs
+    from learning.mdp import GaitMDP  # noqa: PLC0415
+    from learning.store import save_gait, save_result  # noqa: PLC0415
     from learning.train import train  # noqa: PLC0415
     from learning.training import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
 
@@ -94,13 +102,28 @@ def learn_in_worker(
         parallel_episodes=recommended_parallel_episodes(len(working)),
     )
     result = train(mdp, config)
-    save_result(out_path, mdp, result)
     per_step, per_s = mdp.cycle_speed(result.greedy_cycle)
-    cycle_deg = mdp.angles_deg(result.greedy_cycle).reshape(-1, params.n_segments).tolist()
+    candidates = {"learned": (per_step, per_s, list(result.greedy_cycle))}
+    if keep_best:
+        for baseline in baselines(mdp):
+            candidates[baseline.name] = (
+                baseline.mm_per_step,
+                baseline.mm_per_s,
+                list(baseline.cycle),
+            )
+    source = max(candidates, key=lambda name: candidates[name][0])
+    per_step, per_s, cycle = candidates[source]
+    if source == "learned":
+        save_result(out_path, mdp, result)
+    else:
+        save_gait(out_path, mdp, cycle, gait_name(working))
+    cycle_deg = mdp.angles_deg(cycle).reshape(-1, params.n_segments).tolist()
     return {
         "cycle_deg": cycle_deg,
         "mm_per_step": per_step,
         "mm_per_s": per_s,
+        "source": source,
+        "candidates_mm_per_step": {name: value[0] for name, value in candidates.items()},
         "wall_s": result.wall_s,
         "table_bytes": result.table_bytes,
     }
@@ -133,6 +156,10 @@ class LearnJob:
             "gait": None if self.gait is None else self.gait.name,
             "mm_per_step": None if self.result is None else round(self.result["mm_per_step"], 2),
             "mm_per_s": None if self.result is None else round(self.result["mm_per_s"], 1),
+            "source": None if self.result is None else self.result["source"],
+            "candidates_mm_per_step": None
+            if self.result is None
+            else {k: round(v, 2) for k, v in self.result["candidates_mm_per_step"].items()},
         }
 
 
@@ -151,7 +178,7 @@ def _worker_main(connection: Any, *args: Any) -> None:
 
 
 async def run_learn_job(
-    job: LearnJob, params: RobotParams, state_dir: Path, seed: int = 0
+    job: LearnJob, params: RobotParams, state_dir: Path, seed: int = 0, keep_best: bool = False
 ) -> LearnJob:
     """Run ``job`` in a fresh worker process within its budget; never raises.
 
@@ -165,7 +192,7 @@ async def run_learn_job(
     receiver, sender = context.Pipe(duplex=False)
     process = context.Process(
         target=_worker_main,
-        args=(sender, params, job.working, job.trials, job.steps, seed, str(out)),
+        args=(sender, params, job.working, job.trials, job.steps, seed, str(out), keep_best),
         name="wormd-learn",
         daemon=True,
     )
@@ -216,6 +243,7 @@ async def run_learn_job(
     log.info(
         "learned",
         gait=job.gait.name,
+        source=payload["source"],
         mm_per_step=round(payload["mm_per_step"], 2),
         wall_s=round(payload["wall_s"], 1),
     )

@@ -272,7 +272,7 @@ class Runtime:
             self.servo_map,
             settings.health,
             geometry.max_angle_deg,
-            settings.params.servo.idle_current_ma,
+            settings.params.servo,
         )
         self.failure_log: list[dict[str, Any]] = []
         self._pending_failures: list[Failure] = []
@@ -518,6 +518,8 @@ class Runtime:
         self.state = State.RELEARNING
         self.reason = f"learning a gait over segments {', '.join(map(str, self.working))}"
         trials, steps = relearn_budget(len(self.working))
+        trials = self.settings.relearn.trials or trials
+        steps = self.settings.relearn.steps or steps
         job = LearnJob(self.working, trials, steps, self.settings.relearn.budget_s)
         self.learn_job = job
         working = self.working
@@ -534,7 +536,8 @@ class Runtime:
                 self.reason = job.message
 
         self._learn_task = asyncio.create_task(
-            run_learn_job(job, self.settings.params, self.settings.state_dir), name="relearn"
+            run_learn_job(job, self.settings.params, self.settings.state_dir, keep_best=True),
+            name="relearn",
         )
         self._learn_task.add_done_callback(finished)
         log.warning("relearning", working=list(working), trials=trials, steps=steps)

@@ -60,11 +60,13 @@ health:                         # when a servo or segment counts as failed (cont
   weak_ratio: 0.7               # pressing with less than this of its siblings' load current: weak
   press_min_load_ma: 300.0      # siblings' load current above which that verdict is possible
   limit_margin_deg: 12.0        # opened to the limit unloaded, the wall this far inside reach: broken
-  step_evidence: 2              # steps of grip evidence that fail a segment
+  step_evidence: 1              # steps of grip evidence that fail a segment
 
 relearn:
   enabled: true                 # relearn a gait over the working segments after a failure
   budget_s: 60.0                # longest a relearning run may take
+  trials: null                  # trials of a run; null: by the number of working segments
+  steps: null                   # steps per trial; null: likewise
 
 socket:
   path: null                    # the API's Unix socket; null: the daemon's default

@@ -385,3 +385,73 @@ async def test_a_dead_servo_fails_its_segment_until_cleared(short_dir):
         cleared = await call(path, "health", action="clear", segment=2)
         assert cleared == {"cleared": [2], "working_segments": [0, 1, 2, 3, 4, 5]}
         assert (await call(path, "status"))["segments"][2]["health"] == "ok"
+
+
+QUICK_RELEARN = {"relearn": {"trials": 300, "steps": 30, "budget_s": 60}}
+
+
+async def wait_for_state(path: Path, wanted: str, timeout_s: float = 60.0) -> Any:
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while loop.time() < end:
+        status = await call(path, "status")
+        if status["state"] == wanted:
+            return status
+        await asyncio.sleep(0.1)
+    raise AssertionError(
+        f"state {wanted!r} not reached; last: {status['state']} {status['reason']}"
+    )
+
+
+async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short_dir):
+    robot = robot_on()
+    config = make_config(short_dir, "e2e-relearn", **QUICK_RELEARN)
+    async with running(config, robot) as (path, _task):
+        await walk_for(path, 1.0)
+        await call(path, "fault", action="inject", segment=2, kind="dead")
+        status = await wait_for_state(path, "relearning", 5.0)
+        assert status["working_segments"] == [0, 1, 3, 4, 5]
+        assert status["failures"][0]["segment"] == 2
+        assert status["reason"].startswith("learning a gait over segments 0, 1, 3, 4, 5")
+        status = await wait_for_state(path, "walking", 60.0)
+        assert status["gait"]["name"] == "learned-01345"
+        (resume,) = status["resumes"]
+        assert resume["source"] == "learned"
+        # a short run keeps the fastest of its gait and the reference gaits over segments 0-1,3-5
+        assert status["learning"]["mm_per_step"] >= max(
+            status["learning"]["candidates_mm_per_step"].values()
+        )
+        before = robot.true_position_mm
+        await asyncio.sleep(2.0)
+        assert robot.true_position_mm > before + 20.0  # crawling on with five segments
+    # the next time the same segment fails, the stored gait is used at once
+    robot = robot_on()
+    async with running(make_config(short_dir, "e2e-relearn2", **QUICK_RELEARN), robot) as (
+        path,
+        _task,
+    ):
+        await walk_for(path, 0.5)
+        await call(path, "fault", action="inject", segment=2, kind="dead")
+        status = await wait_for_state(path, "walking", 5.0)
+        for _ in range(30):
+            status = await call(path, "status")
+            if status["resumes"]:
+                break
+            await asyncio.sleep(0.05)
+        assert status["resumes"][0]["source"] == "stored"
+        assert status["gait"]["name"] == "learned-01345"
+
+
+async def test_four_failed_segments_leave_it_immobile_with_the_reason(short_dir):
+    robot = robot_on()
+    config = make_config(short_dir, "e2e-immobile", relearn={"enabled": False})
+    async with running(config, robot) as (path, _task):
+        await walk_for(path, 0.5)
+        for segment in (1, 2, 3, 4):
+            await call(path, "fault", action="inject", segment=segment, kind="dead")
+        status = await wait_for_state(path, "immobile", 5.0)
+        assert status["working_segments"] == [0, 5]
+        assert "peristalsis needs 3" in status["reason"]
+        refused = await request(path, "walk")
+        assert refused["error"]["code"] == "refused" and "immobile" in refused["error"]["message"]
+        assert {f["segment"] for f in status["failures"]} == {1, 2, 3, 4}
