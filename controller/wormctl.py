@@ -29,6 +29,8 @@ accept exactly these argument names; an argument in brackets is sent only when g
                                   "kind": str, ["duration_s": number>0], [NAME: number ...]}}
     wormctl fault clear [TARGET] [--segment]
         {"cmd": "fault", "args": {"action": "clear", ["servo": int | "segment": int]}}
+    wormctl health clear [SEGMENT]        {"cmd": "health", "args": {"action": "clear",
+                                                                  ["segment": int]}}
 
 ``fault``: TARGET is a servo ID, or a segment index with ``--segment``; for the whole-line kinds
 (``line_corrupt``, ``line_drop``) TARGET is the word ``line`` and neither ``servo`` nor
@@ -289,7 +291,20 @@ def _pairs(obj: Any, known: Sequence[tuple[str, str, int]]) -> str:
 
 
 _STATUS_KEYS: Final = frozenset(
-    {"state", "segments", "working_segments", "gait", "odometry_mm", "sim", "loop", "bus"}
+    {
+        "state",
+        "reason",
+        "segments",
+        "working_segments",
+        "gait",
+        "odometry_mm",
+        "sim",
+        "loop",
+        "bus",
+        "failures",
+        "learning",
+        "resumes",
+    }
 )
 
 
@@ -334,6 +349,35 @@ def format_status(status: Any) -> str:
         (" ".join(_cell(k) for k in working) or "none") if isinstance(working, list) else "-"
     )
     lines.append(f"state: {_cell(_get(status, 'state'))}   working segments: {working_text}")
+    reason = _get(status, "reason")
+    if reason:
+        lines.append(f"  because: {_cell(reason)}")
+    for failure in _dicts(_get(status, "failures")):
+        servos = failure.get("servos")
+        servo_text = ",".join(_cell(v) for v in servos) if isinstance(servos, list) else "-"
+        lines.append(
+            f"failed: segment {_cell(failure.get('segment'))} (servos {servo_text}) at cycle "
+            f"{_cell(failure.get('cycle'))}, step {_cell(failure.get('step'))}: "
+            f"{_cell(failure.get('reason'))}"
+        )
+    learning = _get(status, "learning")
+    if isinstance(learning, dict):
+        text = (
+            f"learning: {_cell(learning.get('state'))} over segments "
+            f"{' '.join(_cell(k) for k in learning.get('working_segments') or [])}, "
+            f"{_cell(learning.get('elapsed_s'))} s of {_cell(learning.get('budget_s'))} s"
+        )
+        if learning.get("gait"):
+            text += (
+                f" -> {_cell(learning.get('gait'))}, {_cell(learning.get('mm_per_step'))} mm/step"
+                f" (model; kept: {_cell(learning.get('source'))})"
+            )
+        lines.append(text)
+    for resume in _dicts(_get(status, "resumes")):
+        lines.append(
+            f"walked on: {_cell(resume.get('gait'))} ({_cell(resume.get('source'))}) at cycle "
+            f"{_cell(resume.get('cycle'))}"
+        )
     gait = _get(status, "gait")
     if isinstance(gait, dict):
         lines.append(f"gait: {_cell(gait.get('name'))}, step {_cell(gait.get('step'))}")
@@ -493,9 +537,9 @@ def build_parser() -> OneLineParser:
     walk = add("walk", parents=[common], help="start walking")
     walk.add_argument("gait", nargs="?", metavar="GAIT", help="gait name (default: the daemon's)")
     walk.add_argument("--steps", type=positive_int, metavar="N", help="stop after N steps")
-    add("stop", parents=[common], help="stop walking at a safe posture")
-    add("estop", parents=[common], help="emergency stop")
-    add("relax", parents=[common], help="torque off (the robot goes limp)")
+    add("stop", parents=[common], help="finish the step, then hold, gripping")
+    add("estop", parents=[common], help="emergency stop: torque off on every servo at once")
+    add("relax", parents=[common], help="move every segment to its resting angle (0 deg)")
     add("gaits", parents=[common], help="the known gaits")
     learn = add("learn", parents=[common], help="relearn a gait for the working segments")
     learn.add_argument("--budget-s", type=positive_float, metavar="S", help="time budget")
@@ -520,6 +564,12 @@ def build_parser() -> OneLineParser:
     clear = actions.add_parser("clear", parents=[common], help="clear faults (all by default)")
     clear.add_argument("target", type=fault_target, nargs="?", metavar="TARGET", help="servo ID")
     clear.add_argument("--segment", action="store_true", help="TARGET is a segment index")
+    health = add("health", parents=[common], help="unlatch failed segments after a repair")
+    health_actions = health.add_subparsers(dest="action", metavar="ACTION", required=True)
+    unlatch = health_actions.add_parser(
+        "clear", parents=[common], help="clear failures (every segment's by default)"
+    )
+    unlatch.add_argument("segment", type=int, nargs="?", metavar="SEGMENT", help="segment index")
     return parser
 
 
@@ -538,6 +588,10 @@ def build_request(ns: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     elif command == "watch":
         if ns.hz is not None:
             args["hz"] = ns.hz
+    elif command == "health":
+        args["action"] = ns.action
+        if ns.segment is not None:
+            args["segment"] = ns.segment
     elif command == "fault":
         args["action"] = ns.action
         target = ns.target

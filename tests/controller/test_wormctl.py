@@ -511,3 +511,47 @@ def test_wormd_socket_env_is_the_clients_default(
     assert wormctl.main(["stop"]) == 0
     assert daemon.calls == [("stop", {})]
     assert os.environ["WORMD_SOCKET"] == str(daemon.path)
+
+
+def test_health_clear_builds_its_request():
+    parser = wormctl.build_parser()
+    assert wormctl.build_request(parser.parse_args(["health", "clear"])) == (
+        "health",
+        {"action": "clear"},
+    )
+    assert wormctl.build_request(parser.parse_args(["health", "clear", "2"])) == (
+        "health",
+        {"action": "clear", "segment": 2},
+    )
+
+
+def test_status_shows_failures_learning_and_resumes():
+    text = wormctl.format_status(
+        {
+            "state": "relearning",
+            "reason": "learning a gait over segments 0, 1, 3, 4, 5",
+            "failures": [
+                {
+                    "segment": 2,
+                    "servos": [9],
+                    "cycle": 38,
+                    "step": 4,
+                    "reason": "servo 9: no reply for 3 cycles",
+                }
+            ],
+            "learning": {
+                "state": "done",
+                "working_segments": [0, 1, 3, 4, 5],
+                "elapsed_s": 4.2,
+                "budget_s": 60,
+                "gait": "learned-01345",
+                "mm_per_step": 29.8,
+                "source": "learned",
+            },
+            "resumes": [{"gait": "learned-01345", "source": "learned", "cycle": 160}],
+        }
+    )
+    assert "because: learning a gait over segments 0, 1, 3, 4, 5" in text
+    assert "failed: segment 2 (servos 9) at cycle 38, step 4: servo 9: no reply" in text
+    assert "learned-01345, 29.8 mm/step" in text
+    assert "walked on: learned-01345 (learned) at cycle 160" in text
