@@ -268,11 +268,13 @@ class Bus:
         await self.transport.write(packet)
         self._count(servo_id, "tx_bytes", len(packet))
 
-    async def transact(self, request: bytes) -> Transaction:
-        """Send ``request`` and wait for its reply (or ACK), retrying up to the configured bound.
+    async def transact(self, request: bytes, retries: int | None = None) -> Transaction:
+        """Send ``request`` and wait for its reply (or ACK), retrying up to the configured bound
+        (or ``retries``, for a read that must not take long, such as probing a dead servo).
 
         Never raises for anything a servo or the line did; see :class:`Transaction`.
         """
+        bound = self.config.retries if retries is None else retries
         decoded = proto.decode_command(request)
         if not isinstance(decoded, proto.CommandPacket) or decoded.servo_id == proto.BROADCAST_ID:
             await self.send(request)
@@ -290,7 +292,7 @@ class Bus:
         message = ""
         attempts = 0
         async with self._lock:
-            while attempts <= self.config.retries:
+            while attempts <= bound:
                 attempts += 1
                 if attempts > 1:
                     self._count(servo_id, "retries")

@@ -224,8 +224,6 @@ class HealthMonitor:
                 if flags & SUSPECT_FLAGS:
                     names = "|".join(f.name or "?" for f in ReplyFlag if f & flags & SUSPECT_FLAGS)
                     suspect.append(f"servo {servo.servo_id}: status flags {names}")
-                if pressing[k] and servo.ok and not math.isnan(servo.current_ma):
-                    ev.load_ma.append(servo.current_ma - self.idle_current_ma)
             seg_ev = self._segment[k]
             goal = goals_deg[k] if goals_deg is not None else math.nan
             steady = (
@@ -241,6 +239,10 @@ class HealthMonitor:
                 torque = min(self._stiffness * error_deg, self._max_torque_nm)
                 seg_ev.expected_load_ma.append(torque * self._ma_per_nm)
                 seg_ev.settled_load_ma.append(segment.current_ma - self.idle_current_ma)
+                for servo in segment.servos:  # the siblings compared, on settled presses too
+                    if servo.ok and not math.isnan(servo.current_ma):
+                        load = servo.current_ma - self.idle_current_ma
+                        self._servo[servo.servo_id].load_ma.append(load)
             if k in self.failures:
                 continue
             stuck = self._stuck(k, segment, goals_deg)

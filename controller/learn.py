@@ -142,9 +142,10 @@ class LearnJob:
     message: str | None = None
     result: dict[str, Any] | None = None
     gait: Gait | None = None
+    ended_s: float | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        elapsed = time.monotonic() - self.started_s
+        elapsed = (self.ended_s or time.monotonic()) - self.started_s
         return {
             "state": self.state,
             "working_segments": list(self.working),
@@ -216,6 +217,7 @@ async def run_learn_job(
         except EOFError:
             status, payload = "error", f"the worker died (exit status {process.exitcode})"
     except TimeoutError:
+        job.ended_s = time.monotonic()
         job.state = "over_budget"
         job.message = (
             f"learning did not finish within its budget of {job.budget_s:g} s; nothing was "
@@ -231,6 +233,7 @@ async def run_learn_job(
         if process.pid is not None:
             await loop.run_in_executor(None, process.join, 5.0)
         receiver.close()
+    job.ended_s = time.monotonic()
     if status != "ok":
         job.state = "failed"
         job.message = f"learning failed: {payload}"

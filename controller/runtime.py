@@ -77,6 +77,8 @@ STATS_WINDOW = 2000
 #: asyncio's timers wake up to a millisecond late (epoll's resolution), which would be most of the
 #: jitter budget. Other tasks (the socket API) run during the yielding.
 SPIN_S = 0.0015
+#: A failed segment's servos: one of them is read every this many cycles.
+FAILED_PROBE_EVERY = 25
 #: The watchdog is not pinged while the loop's last this many cycles all overran.
 WATCHDOG_OVERRUN_STREAK = 3
 
@@ -407,9 +409,19 @@ class Runtime:
             whole = ids[self._full_cursor % len(ids)]
             self._full_cursor += 1
         health = self.health
+        probe = -1  # a failed segment's servos are read only now and then (each read of a dead
+        # servo waits out its timeouts and retries, which would stretch every cycle)
+        failed_ids = [sid for k in health.failures for sid in self.servo_map.ids[k]]
+        if failed_ids and self.stats.cycles % FAILED_PROBE_EVERY == 0:
+            probe = failed_ids[(self.stats.cycles // FAILED_PROBE_EVERY) % len(failed_ids)]
         for sid in ids:
+            if sid != probe and sid in failed_ids:
+                continue
             plan = self.full_plan if sid == whole else self.plan
-            result = await self.bus.transact(plan.request(sid))
+            # no retries for a servo that did not answer last time either: a dead servo's
+            # timeouts would otherwise stretch each cycle before the verdict by ~20 ms a servo
+            quick = sid == probe or self._reading_of[sid].missed > 0
+            result = await self.bus.transact(plan.request(sid), 0 if quick else None)
             reply = result.reply
             if reply is not None:
                 self._reading_of[sid].update(reply.fields(), int(reply.status))

@@ -9,15 +9,26 @@ import pytest
 from controller import demo
 
 
-@pytest.mark.timeout(90)
-def test_demo_walks_forward_and_stops_the_daemon(capsys):
+@pytest.mark.timeout(120)
+def test_demo_walks_loses_a_segment_walks_on_and_stops_the_daemon(capsys):
     assert demo.main(["--seconds", "3"]) == 0
     out = capsys.readouterr().out
     assert "$ wormctl walk" in out and "$ wormctl stop" in out
-    walked = re.search(r"walked (\d+\.\d) mm", out)
+    assert "$ wormctl fault inject 2 dead --segment" in out
+    assert "failure detected                   segment 2 (no_reply)" in out
+    walked = re.search(r"walked \(true position\) +(\d+\.\d) mm", out)
     assert walked is not None and float(walked.group(1)) > 50.0, out
+    after = re.search(r"speed on five segments +(-?\d+\.\d) mm/s", out)
+    assert after is not None and float(after.group(1)) > 10.0, out
     assert "state: holding" in out  # the status table after stop
     assert "wormd stopped with exit status 0" in out
+
+
+@pytest.mark.timeout(60)
+def test_demo_without_the_fault(capsys):
+    assert demo.main(["--seconds", "2", "--fault-segment", "-1"]) == 0
+    out = capsys.readouterr().out
+    assert "fault inject" not in out and "wormd stopped with exit status 0" in out
 
 
 def test_demo_rejects_a_bad_argument(capsys):
