@@ -620,6 +620,13 @@ class LoopConfig(_Section):
         default=1.0,
         metadata=_spec("one log summary line per this many seconds", low=0.0, low_open=True),
     )
+    clock: Literal["real", "lockstep"] = field(
+        default="real",
+        metadata=_spec(
+            "real: a cycle every period_s of wall time; lockstep: cycles back to back, time is "
+            "cycles x period_s, shared with a simulator run with wormsim --lockstep (tests)"
+        ),
+    )
 
     def _check(self) -> None:
         if not self.read_fields:

@@ -156,6 +156,7 @@ class RuntimeSettings:
     on_shutdown: str
     failed_segment_mode: str  # torque_off or brake
     telemetry_hz: float
+    lockstep: bool  # time is cycles x period, shared with a lockstep simulator
     state_dir: Path
     health: HealthConfig
     relearn: RelearnConfig
@@ -208,6 +209,7 @@ class RuntimeSettings:
             health=config.health,
             relearn=config.relearn,
             telemetry_hz=config.socket.telemetry_hz,
+            lockstep=config.loop.clock == "lockstep",
             state_dir=Path(config.state_dir) if config.state_dir else default_state_dir(),
         )
 
@@ -301,6 +303,7 @@ class Runtime:
         self._last_summary_s = 0.0
         self._summary_cycles = 0
         self._last_ping_s = -math.inf
+        self._virtual_s = 0.0
         self.ready = asyncio.Event()
 
     # ------------------------------------------------------------------------- lifecycle
@@ -323,7 +326,7 @@ class Runtime:
         self.goal_angles = [
             REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments
         ]
-        self._started_s = asyncio.get_running_loop().time()
+        self._started_s = self.now_s()
 
     def request_shutdown(self) -> None:
         self._stopping.set()
@@ -334,17 +337,30 @@ class Runtime:
         period = self.period_s
         next_s = loop.time()
         self._last_summary_s = next_s
+        lockstep = self.settings.lockstep
         while not self._stopping.is_set():
-            delay = next_s - loop.time() - SPIN_S
-            if delay > 0:
-                await asyncio.sleep(delay)  # at most one period: shutdown waits no longer
-            while loop.time() < next_s:  # noqa: ASYNC110 - the last stretch: timers are coarse
-                await asyncio.sleep(0)
-            if self._stopping.is_set():
-                break
+            if lockstep:
+                # no waiting for the wall clock: time is the cycle count; while a gait is being
+                # learned the robot holds and the shared clock stands still
+                await asyncio.sleep(0 if self.state is not State.RELEARNING else 0.01)
+                if self._stopping.is_set():
+                    break
+                if self.state is State.RELEARNING:
+                    continue
+                next_s = loop.time()
+            else:
+                delay = next_s - loop.time() - SPIN_S
+                if delay > 0:
+                    await asyncio.sleep(delay)  # at most one period: shutdown waits no longer
+                while loop.time() < next_s:  # noqa: ASYNC110 - the last stretch: coarse timers
+                    await asyncio.sleep(0)
+                if self._stopping.is_set():
+                    break
             started = loop.time()
             cpu0 = time.thread_time()
-            await self._cycle(started)
+            if lockstep:
+                self._virtual_s += period
+            await self._cycle(self.now_s())
             ended = loop.time()
             stats = self.stats
             stats.cycles += 1
@@ -363,6 +379,13 @@ class Runtime:
             self._after_cycle(ended)
             if not self.ready.is_set():
                 self.ready.set()
+
+    def now_s(self) -> float:
+        """The runtime's time: the event loop's clock, or in lockstep the cycles times the period
+        (the clock the simulator shares)."""
+        if self.settings.lockstep:
+            return self._virtual_s
+        return asyncio.get_running_loop().time()
 
     def _after_cycle(self, now_s: float) -> None:
         notifier = self.notifier
@@ -569,12 +592,12 @@ class Runtime:
         self.reason = None
         self.state = State.WALKING if self._resume_walking else State.HOLDING
         if self.state is State.WALKING:
-            self._walk_started = (asyncio.get_running_loop().time(), self.odometer.distance_mm)
+            self._walk_started = (self.now_s(), self.odometer.distance_mm)
         record = {
             "gait": name,
             "source": source,
             "working_segments": list(self.working),
-            "at_s": round(asyncio.get_running_loop().time(), 3),
+            "at_s": round(self.now_s(), 3),
             "cycle": self.health.cycle,
         }
         self.resumes.append(record)
@@ -675,7 +698,7 @@ class Runtime:
             self.gait_name = name
             self.executor.done = True
             self._walk_steps_started = 0
-            self._walk_started = (asyncio.get_running_loop().time(), self.odometer.distance_mm)
+            self._walk_started = (self.now_s(), self.odometer.distance_mm)
         self._relaxing = False
         self._stop_after_step = False
         self.steps_left = steps
@@ -707,7 +730,7 @@ class Runtime:
             await self._torque_on()
         angles = [seg.angle_deg for seg in self.segments]
         grips = [False] * self.n_segments
-        now = asyncio.get_running_loop().time()
+        now = self.now_s()
         self.executor.start([REST_DEG] * self.n_segments, now, angles, grips)
         self.goal_angles = [REST_DEG] * self.n_segments
         self._relaxing = True
@@ -842,7 +865,7 @@ class Runtime:
         if self._walk_started is None or self.state is not State.WALKING:
             return None
         started_s, started_mm = self._walk_started
-        elapsed = asyncio.get_running_loop().time() - started_s
+        elapsed = self.now_s() - started_s
         return (self.odometer.distance_mm - started_mm) / elapsed if elapsed > 0 else None
 
     def status(self) -> dict[str, Any]:
@@ -891,7 +914,7 @@ class Runtime:
     def telemetry(self) -> dict[str, Any]:
         event: dict[str, Any] = {
             "event": "telemetry",
-            "t_s": round(asyncio.get_running_loop().time() - self._started_s, 3),
+            "t_s": round(self.now_s() - self._started_s, 3),
             "state": self.state.value,
             "step": self.steps_done,
             "gait": self.gait_name,

@@ -35,6 +35,7 @@ loop:
   read_fields: [present_position, present_current]  # present-block registers read every cycle
   full_read_every: 10           # every Nth cycle one servo gets the whole present block; 0 disables
   summary_interval_s: 1.0       # one log summary line per this many seconds
+  clock: real                   # real, or lockstep with wormsim --lockstep (the fault harness)
 
 grip:
   current_threshold_ma: 250.0   # a segment grips when its servos' mean current passes this

@@ -1,6 +1,15 @@
 """``wormsim``: the simulated robot as a separate process behind a pseudo-terminal.
 
+    wormsim scenario FILE... [--out DIR]         (the simulated-fault harness: sim.scenario)
     wormsim --pty [--segments N] [--faults FILE] [--wire-time] [--baud B] [--seed S] [--echo]
+                  [--lockstep PERIOD_S] [--wall-width-mm W] [--friction MU]
+                  [--narrowing X0:X1:W ...] [--report FILE]
+
+``--lockstep PERIOD_S``: the robot's clock advances by PERIOD_S at each goal packet (the start of
+the host's control cycle) instead of following the wall clock: the clock a daemon in lockstep
+mode (``loop.clock: lockstep``) shares with it, so a run gives the same figures on any machine.
+``--report FILE``: after each such cycle one JSON line ``{"t_s": ..., "x_mm": ...}`` with the
+robot's true tail position (what the simulated-fault harness measures speeds with).
 
 The first line on stdout is the path of the terminal to open (``/dev/pts/N``), flushed at once;
 nothing else is ever written to stdout. The simulator then answers on that terminal, like servos
@@ -21,12 +30,13 @@ import time
 import tty
 from collections.abc import Sequence
 from types import FrameType
+from typing import TextIO
 
 from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from controller.errors import ConfigError
 from sim.clock import MonotonicClock
 from sim.faults import check_targets, load_scenario
-from sim.params import RobotParams
+from sim.params import Course, RobotParams
 from sim.robot import SimRobot
 
 PROG = "wormsim"
@@ -59,7 +69,48 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--echo", action="store_true", help="echo the host's bytes back first (one-wire adapter)"
     )
+    parser.add_argument(
+        "--lockstep",
+        type=_positive_float,
+        metavar="PERIOD_S",
+        help="advance the clock by PERIOD_S at each goal packet (shared with the host)",
+    )
+    parser.add_argument(
+        "--wall-width-mm", type=_positive_float, default=250.0, help="channel width (default 250)"
+    )
+    parser.add_argument(
+        "--friction", type=_positive_float, default=0.5, help="grip friction (default 0.5)"
+    )
+    parser.add_argument(
+        "--narrowing",
+        type=_narrowing,
+        action="append",
+        default=[],
+        metavar="X0:X1:W",
+        help="a section from X0 to X1 mm of width W mm (repeatable)",
+    )
+    parser.add_argument("--report", metavar="FILE", help="true position per cycle (lockstep)")
     return parser
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def _narrowing(text: str) -> tuple[float, float, float]:
+    try:
+        x0, x1, width = (float(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected X0:X1:W in mm (e.g. 500:900:230), got {text!r}"
+        ) from None
+    return x0, x1, width
 
 
 def _error(message: str) -> int:
@@ -68,16 +119,34 @@ def _error(message: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    if arguments[:1] == ["scenario"]:  # the fault harness (sim.scenario)
+        from sim.scenario import main as scenario_main  # noqa: PLC0415 - it drives wormd
+
+        return scenario_main(arguments[1:])
+    args = build_parser().parse_args(arguments)
     if not args.pty:
         return _error("nothing to do: give --pty to serve the simulator on a pseudo-terminal")
+    if args.lockstep is not None and args.wire_time:
+        return _error("--lockstep and --wire-time exclude each other (lockstep time is virtual)")
+    if args.report is not None and args.lockstep is None:
+        return _error("--report needs --lockstep")
+    try:
+        course = Course(
+            wall_width_mm=args.wall_width_mm,
+            grip_friction=args.friction,
+            narrowings=tuple(args.narrowing),
+        )
+    except ValueError as exc:
+        return _error(f"bad course: {exc}")
     robot = SimRobot(
-        RobotParams(n_segments=args.segments),
-        clock=MonotonicClock(),
+        RobotParams(n_segments=args.segments, course=course),
+        clock=None if args.lockstep is not None else MonotonicClock(),
         seed=args.seed,
         wire_time=args.wire_time,
         baud=args.baud,
         echo=args.echo,
+        lockstep_s=args.lockstep,
     )
     if args.faults is not None:
         try:
@@ -87,15 +156,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _error(str(exc))
         for fault in faults:
             robot.inject(fault)
-    return serve_pty(robot)
+    report = None
+    if args.report is not None:
+        try:
+            report = open(args.report, "w", encoding="utf-8")  # noqa: SIM115 - lives as long as the server
+        except OSError as exc:
+            return _error(f"cannot write the report {args.report}: {exc}")
+    try:
+        return serve_pty(robot, report)
+    finally:
+        if report is not None:
+            report.close()
 
 
 class _PtyServer:
     """One robot behind the master side of a pseudo-terminal."""
 
-    def __init__(self, robot: SimRobot, master: int) -> None:
+    def __init__(self, robot: SimRobot, master: int, report: TextIO | None = None) -> None:
         self.robot = robot
         self.master = master
+        self.report = report
+        self._reported_s = -1.0
         self._late: list[tuple[float, int, bytes]] = []
         self._seq = 0
         self.overrun_bytes = 0
@@ -119,6 +200,11 @@ class _PtyServer:
             else:
                 self._seq += 1
                 heapq.heappush(self._late, (start + delay, self._seq, chunk))
+        if self.report is not None and self.robot.elapsed_s != self._reported_s:
+            self._reported_s = self.robot.elapsed_s
+            x_mm = self.robot.true_position_mm
+            self.report.write(f'{{"t_s": {self._reported_s:.6f}, "x_mm": {x_mm:.4f}}}\n')
+            self.report.flush()
 
     def send_due(self) -> None:
         now = time.monotonic()
@@ -139,7 +225,7 @@ class _PtyServer:
         self.overrun_bytes += len(data) - written
 
 
-def serve_pty(robot: SimRobot) -> int:
+def serve_pty(robot: SimRobot, report: TextIO | None = None) -> int:
     """Open a pseudo-terminal, print its path, answer on it until SIGTERM/SIGINT; exit 0."""
     master, slave = os.openpty()
     # Raw on the slave: no echo, no line editing, no CR/LF translation, 8 bit clean. The slave
@@ -158,7 +244,7 @@ def serve_pty(robot: SimRobot) -> int:
     signal.set_wakeup_fd(wake_w)
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    server = _PtyServer(robot, master)
+    server = _PtyServer(robot, master, report)
     print(path, flush=True)
     ids = [sid for segment in robot.servo_ids for sid in segment]
     print(

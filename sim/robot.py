@@ -59,7 +59,7 @@ from controller.protocol import (
     TorqueMode,
     return_delay_s,
 )
-from sim.clock import Clock, MonotonicClock
+from sim.clock import Clock, ManualClock, MonotonicClock
 from sim.faults import Fault, FaultKind, check_targets
 from sim.kinematics import Body
 from sim.params import SERVOS_PER_SEGMENT, RobotParams
@@ -143,6 +143,10 @@ class SimRobot:
     host's own bytes first, like a one-wire adapter. ``seed`` seeds every random fault effect.
     ``calibration`` maps segment angles to the servos of every segment (default: the sim's own,
     :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation.
+    ``lockstep_s``: the clock is a :class:`ManualClock` that every long packet (the host's goal
+    write, which starts each control cycle) advances by that period, so the robot's time is the
+    host's cycle count times its period, however fast either side runs: the clock a daemon in
+    lockstep mode shares with it.
 
     Thread-safe: ``handle``, ``process``, ``poll``, ``advance_to``, ``inject``, ``clear`` and the
     snapshots take the robot's lock, so a transport thread and a test can share one robot.
@@ -161,6 +165,7 @@ class SimRobot:
         echo: bool = False,
         calibration: Sequence[JointCalibration] = DEFAULT_CALIBRATION,
         assumptions: SimAssumptions | None = None,
+        lockstep_s: float | None = None,
     ) -> None:
         self.params = params if params is not None else RobotParams()
         n = self.params.n_segments
@@ -174,6 +179,14 @@ class SimRobot:
             raise ValueError(
                 f"calibration needs {SERVOS_PER_SEGMENT} joints, got {len(calibration)}"
             )
+        if lockstep_s is not None:
+            if not (lockstep_s > 0.0 and math.isfinite(lockstep_s)):
+                raise ValueError(f"lockstep_s must be finite and > 0, got {lockstep_s}")
+            if clock is None:
+                clock = ManualClock()
+            if not isinstance(clock, ManualClock):
+                raise ValueError("lockstep needs a ManualClock (or none: one is made)")
+        self.lockstep_s = lockstep_s
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.seed = seed
         self.tick_s = float(tick_s)
@@ -654,6 +667,12 @@ class SimRobot:
                         servo.note_bad_packet()
                 continue
             if isinstance(item, LongPacket):
+                if self.lockstep_s is not None and isinstance(self.clock, ManualClock):
+                    # a control cycle begins: the previous one's goals acted for one period
+                    self.clock.advance(self.lockstep_s)
+                    now = self.clock.now()
+                    self._advance_to(now)
+                    elapsed = now - self._t0
                 address = item.address
                 for servo_id, payload in item.records:
                     for servo in by_id.get(servo_id, ()):
