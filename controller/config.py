@@ -766,7 +766,7 @@ class HealthConfig(_Section):
             low_open=True,
         ),
     )
-    stuck_cycles: int = field(default=3, metadata=_spec("cycles of that before the verdict", low=1))
+    stuck_cycles: int = field(default=2, metadata=_spec("cycles of that before the verdict", low=1))
     weak_ratio: float = field(
         default=0.7,
         metadata=_spec(

@@ -77,6 +77,9 @@ STATS_WINDOW = 2000
 #: asyncio's timers wake up to a millisecond late (epoll's resolution), which would be most of the
 #: jitter budget. Other tasks (the socket API) run during the yielding.
 SPIN_S = 0.0015
+#: How far beyond the wall a gripping segment presses while the robot holds (segment degrees):
+#: enough current to stay over the grip threshold, far from stall.
+HOLD_PRESS_DEG = 8.0
 #: A failed segment's servos: one of them is read every this many cycles.
 FAILED_PROBE_EVERY = 25
 #: The watchdog is not pinged while the loop's last this many cycles all overran.
@@ -282,6 +285,7 @@ class Runtime:
         self._pending_failures: list[Failure] = []
         self._resume_walking = False
         self.resumes: list[dict[str, Any]] = []
+        self.step_end_cycles: collections.deque[int] = collections.deque(maxlen=STATS_WINDOW)
         self.state = State.IDLE
         self.reason: str | None = None
         self.working: tuple[int, ...] = tuple(range(n))
@@ -340,13 +344,11 @@ class Runtime:
         lockstep = self.settings.lockstep
         while not self._stopping.is_set():
             if lockstep:
-                # no waiting for the wall clock: time is the cycle count; while a gait is being
-                # learned the robot holds and the shared clock stands still
-                await asyncio.sleep(0 if self.state is not State.RELEARNING else 0.01)
+                # no waiting for the wall clock: time is the cycle count (while a gait is being
+                # learned the robot holds, and the shared clock runs on at the machine's pace)
+                await asyncio.sleep(0)
                 if self._stopping.is_set():
                     break
-                if self.state is State.RELEARNING:
-                    continue
                 next_s = loop.time()
             else:
                 delay = next_s - loop.time() - SPIN_S
@@ -487,6 +489,7 @@ class Runtime:
                         self.odometer.contact_deg,
                     )
                     self.steps_done += 1
+                    self.step_end_cycles.append(self.health.cycle)
                     if self.steps_left is not None:
                         self.steps_left -= 1
                 if self._stop_after_step or (self.steps_left is not None and self.steps_left <= 0):
@@ -551,6 +554,7 @@ class Runtime:
             self.reason = "a segment failed and relearning is off (relearn.enabled)"
             return
         self.state = State.RELEARNING
+        self._light_hold()
         self.reason = f"learning a gait over segments {', '.join(map(str, self.working))}"
         trials, steps = relearn_budget(len(self.working))
         trials = self.settings.relearn.trials or trials
@@ -603,7 +607,18 @@ class Runtime:
         self.resumes.append(record)
         log.warning("resumed", **record)
 
+    def _light_hold(self) -> None:
+        """Hold with a light grip while waiting: a press at stall current for minutes would
+        overheat the servos (the simulator's thermal model cuts them out in about four)."""
+        if self.goal_angles is None:
+            return
+        for k in self.working:
+            segment = self.segments[k]
+            if segment.gripping and not math.isnan(segment.angle_deg):
+                self.goal_angles[k] = min(self.goal_angles[k], segment.angle_deg + HOLD_PRESS_DEG)
+
     def _enter_holding(self) -> None:
+        self._light_hold()
         self.state = State.HOLDING
         self._stop_after_step = False
         self.steps_left = None
@@ -902,6 +917,7 @@ class Runtime:
             "torque": "on" if self.torque_on else "off",
             "learning": None if self.learn_job is None else self.learn_job.as_dict(),
             "failures": self.failure_log,
+            "step_end_cycles": list(self.step_end_cycles),
             "resumes": self.resumes,
             "gait_files_ignored": self.state_errors,
             "odometry_mm": round(self.odometer.distance_mm, 2),

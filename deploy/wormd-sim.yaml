@@ -57,7 +57,7 @@ health:                         # when a servo or segment counts as failed (cont
   window_cycles: 50             # cycles over which lost replies are counted
   intermittent_fail_fraction: 0.2  # lost replies in the window that fail a servo
   stuck_deg: 10.0               # this far from its siblings (or a contracting segment from its goal)
-  stuck_cycles: 3               # cycles of that before the verdict
+  stuck_cycles: 2               # cycles of that before the verdict
   weak_ratio: 0.7               # pressing with less than this of its siblings' load current: weak
   press_min_load_ma: 300.0      # siblings' load current above which that verdict is possible
   limit_margin_deg: 12.0        # opened to the limit unloaded, the wall this far inside reach: broken

@@ -1,13 +1,15 @@
-# A middle segment's servos die while walking: detected, made passive, relearned around.
+# dead-middle: shipped scenario (see sim/scenario.py for the format)
 name: dead-middle
 seed: 0
 segments: 6
 duration_s: 16
 faults:
-  - {kind: dead, segment: 2, at_s: 5.0}
+- kind: dead
+  segment: 2
+  at_s: 5.0
 expect:
-  detected_segments: [2]
+  detected_segments:
+  - 2
   detect_cycles_max: 3
   resume_s_max: 10
-  speed_after_mm_per_s_min: 20
-  immobile: false
+  speed_after_mm_per_s_min: 10

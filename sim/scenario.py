@@ -30,6 +30,7 @@ A scenario::
       speed_after_mm_per_s_min: 20
       immobile: false
       false_positives_max: 0
+      speed_mm_per_s_min: 50      # over the whole run (a harmless fault)
 
 Faults take effect at a time (``at_s`` or ``at_cycle``), not at a gait step: the simulator cannot
 see steps and an injection through the socket would depend on how fast the harness polls.
@@ -74,8 +75,13 @@ EXPECT_KEYS = {
     "speed_after_mm_per_s_min",
     "immobile",
     "false_positives_max",
+    "speed_mm_per_s_min",
 }
 POLL_S = 0.1
+#: The speed after walking on is measured from this long after the resume ...
+SETTLE_S = 2.0
+#: ... over this long, on the shared clock.
+AFTER_S = 8.0
 STARTUP_S = 30.0
 
 
@@ -188,7 +194,11 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 status = request_sync(socket_path, "status")["result"]
                 polls.append(status)
                 virtual = status["loop"]["cycles"] * period
-                if virtual >= duration and status["state"] != "relearning":
+                resumes = status.get("resumes") or []
+                end = duration
+                if resumes:  # walk on long enough to measure the speed after
+                    end = max(end, resumes[-1]["at_s"] + SETTLE_S + AFTER_S)
+                if virtual >= end and status["state"] != "relearning":
                     break
                 time.sleep(POLL_S)
             final = request_sync(socket_path, "status")["result"]
@@ -229,6 +239,7 @@ def summarise(
         if "segment" in f or "servo" in f
     }
     failures = final.get("failures") or []
+    step_ends = final.get("step_end_cycles") or []
     resumes = final.get("resumes") or []
     first_onset = min(onsets) if onsets else None
     detections = []
@@ -246,18 +257,29 @@ def summarise(
                 else failure["cycle"] - round(onset / period),
                 "latency_s": None if onset is None else at_s - onset,
                 "step": failure["step"],
+                # gait steps that ended between the fault's onset and the verdict
+                "latency_steps": None
+                if onset is None
+                else sum(1 for c in step_ends if onset / period <= c <= failure["cycle"]),
             }
         )
     learning = final.get("learning") or {}
     resume_s = None
+    resume_cycles = None
     if failures and resumes:
         last_failure_cycle = failures[-1]["cycle"]
         after = [r for r in resumes if r["cycle"] >= last_failure_cycle]
         if after:
-            virtual_s = (after[0]["cycle"] - last_failure_cycle) * period
-            learn_wall = learning.get("elapsed_s") if after[0]["source"] == "learned" else 0.0
-            resume_s = virtual_s + float(learn_wall or 0.0)
-    end_s = positions[-1]["t_s"] if positions else 0.0
+            # with a stored gait the resume is a matter of cycles on the shared clock; when a
+            # gait was learned, the learning's wall time (the loop holds, cycling on meanwhile)
+            resume_cycles = after[0]["cycle"] - last_failure_cycle
+            if after[0]["source"] == "learned":
+                resume_s = float(learning.get("elapsed_s") or 0.0)
+            else:
+                resume_s = resume_cycles * period
+    # fixed windows on the shared clock, not the last cycle the harness happened to see
+    last_s = positions[-1]["t_s"] if positions else 0.0
+    end_s = min(last_s, float(scenario["duration_s"]))
     if first_onset is not None and first_onset < end_s:
         start_s = min(2.0, first_onset / 2)
         before = (_x_at(positions, first_onset) - _x_at(positions, start_s)) / max(
@@ -267,11 +289,11 @@ def summarise(
         before = (_x_at(positions, end_s) - _x_at(positions, 2.0)) / max(end_s - 2.0, 1e-9)
     after_speed = None
     if resumes:
-        resumed_s = resumes[-1]["at_s"] + 2.0  # settle into the new gait first
-        if resumed_s < end_s:
-            after_speed = (_x_at(positions, end_s) - _x_at(positions, resumed_s)) / (
-                end_s - resumed_s
-            )
+        resumed_s = resumes[-1]["at_s"] + SETTLE_S  # settle into the new gait first
+        if resumed_s + AFTER_S <= last_s + 1e-9:
+            after_speed = (
+                _x_at(positions, resumed_s + AFTER_S) - _x_at(positions, resumed_s)
+            ) / AFTER_S
     working = final.get("working_segments") or []
     fraction = None
     if learning.get("mm_per_step") is not None and 3 <= len(working) <= 4:
@@ -285,12 +307,15 @@ def summarise(
         "segments_named": [d["segment"] for d in detections],
         "false_positives": sum(1 for d in detections if d["segment"] not in faulted),
         "resume_s": resume_s,
+        "resume_cycles": resume_cycles,
         "learn_wall_s": learning.get("elapsed_s"),
         "learned_source": learning.get("source"),
         "learned_mm_per_step": learning.get("mm_per_step"),
         "fraction_of_optimum": fraction,
         "speed_before_mm_per_s": before,
         "speed_after_mm_per_s": after_speed,
+        "speed_overall_mm_per_s": (_x_at(positions, end_s) - _x_at(positions, 2.0))
+        / max(end_s - 2.0, 1e-9),
         "cycles": final["loop"]["cycles"],
         "period_s": period,
         "daemon_exit_status": daemon_status,
@@ -318,7 +343,10 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
         failed.append(
             f"detected segments {result['segments_named']}, expected {expect['detected_segments']}"
         )
-    for key, field in (("detect_cycles_max", "latency_cycles"), ("detect_steps_max", "step")):
+    for key, field in (
+        ("detect_cycles_max", "latency_cycles"),
+        ("detect_steps_max", "latency_steps"),
+    ):
         if key in expect and detections:
             worst = max(d[field] or 0 for d in detections)
             if worst > expect[key]:
@@ -333,6 +361,12 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
     ):
         failed.append(
             f"speed after {result['speed_after_mm_per_s']} < {expect['speed_after_mm_per_s_min']}"
+        )
+    if "speed_mm_per_s_min" in expect and (
+        result["speed_overall_mm_per_s"] < expect["speed_mm_per_s_min"]
+    ):
+        failed.append(
+            f"speed {result['speed_overall_mm_per_s']:.1f} < {expect['speed_mm_per_s_min']}"
         )
     if "immobile" in expect and (result["state"] == "immobile") != bool(expect["immobile"]):
         failed.append(f"state {result['state']}, immobile expected: {expect['immobile']}")

@@ -1,0 +1,13 @@
+# broken-link-tail: shipped scenario (see sim/scenario.py for the format)
+name: broken-link-tail
+seed: 0
+segments: 6
+duration_s: 16
+faults:
+- kind: broken_link
+  servo: 2
+  at_s: 5.0
+expect:
+  detected_segments:
+  - 0
+  detect_steps_max: 2

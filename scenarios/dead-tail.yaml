@@ -1,0 +1,15 @@
+# dead-tail: shipped scenario (see sim/scenario.py for the format)
+name: dead-tail
+seed: 0
+segments: 6
+duration_s: 16
+faults:
+- kind: dead
+  segment: 0
+  at_s: 5.0
+expect:
+  detected_segments:
+  - 0
+  detect_cycles_max: 3
+  resume_s_max: 10
+  speed_after_mm_per_s_min: 10

@@ -1,0 +1,12 @@
+# slow-middle: shipped scenario (see sim/scenario.py for the format)
+name: slow-middle
+seed: 0
+segments: 6
+duration_s: 16
+faults:
+- kind: slow
+  servo: 10
+  delay_s: 0.002
+  at_s: 2.0
+expect:
+  detected_segments: []

@@ -1,0 +1,14 @@
+# weak-head: shipped scenario (see sim/scenario.py for the format)
+name: weak-head
+seed: 0
+segments: 6
+duration_s: 16
+faults:
+- kind: weak
+  servo: 22
+  factor: 0.5
+  at_s: 5.0
+expect:
+  detected_segments:
+  - 5
+  detect_steps_max: 2

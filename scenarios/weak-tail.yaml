@@ -1,0 +1,14 @@
+# weak-tail: shipped scenario (see sim/scenario.py for the format)
+name: weak-tail
+seed: 0
+segments: 6
+duration_s: 16
+faults:
+- kind: weak
+  servo: 2
+  factor: 0.5
+  at_s: 5.0
+expect:
+  detected_segments:
+  - 0
+  detect_steps_max: 2
