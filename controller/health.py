@@ -12,7 +12,7 @@ Evidence per servo, every cycle:
 * **Position against its siblings.** The four servos of a segment imply one angle. A servo whose
   implied angle stays more than ``stuck_deg`` from the median of its segment's others for
   ``stuck_cycles`` cycles: failed, "stuck". A whole segment commanded to contract by more than
-  ``stuck_deg`` that does not move for ``stuck_cycles`` cycles: failed, "does not move" (no wall
+  ``stuck_deg`` that does not move for ``stuck_cycles`` + 1 cycles: failed, "does not move" (no wall
   stops a contraction; an expansion may be stopped by the wall, which is a grip).
 
 Evidence per segment, at the end of each step in which it was to grip (pressing on the wall is
@@ -294,7 +294,9 @@ class HealthMonitor:
             moved = math.isnan(seg_ev.last_deg) or abs(angle - seg_ev.last_deg) > 0.5
             contracting = goals_deg[k] < angle - s.stuck_deg
             seg_ev.still = 0 if moved or not contracting else seg_ev.still + 1
-            if seg_ev.still >= s.stuck_cycles:
+            # one cycle more than for a servo: a segment that was pressing first unwinds its
+            # servos' press (up to ~40 ms at the speed limit) before its shaft moves
+            if seg_ev.still >= s.stuck_cycles + 1:
                 return self._fail(
                     k,
                     self.servo_map.ids[k],

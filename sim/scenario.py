@@ -135,6 +135,7 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
     """Run one scenario; returns its result record."""
     from controller.wormctl import request_sync  # noqa: PLC0415
 
+    workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
     period = _period_s(segments)
     faults = []
@@ -242,10 +243,23 @@ def summarise(
     step_ends = final.get("step_end_cycles") or []
     resumes = final.get("resumes") or []
     first_onset = min(onsets) if onsets else None
+
+    def segment_of(fault: dict[str, Any]) -> int | None:
+        if "segment" in fault:
+            return int(fault["segment"])
+        if "servo" in fault:
+            return (int(fault["servo"]) - 1) // 4
+        return None
+
     detections = []
     for failure in failures:
         at_s = failure["cycle"] * period
-        onset = max((o for o in onsets if o <= at_s + 1e-9), default=first_onset)
+        # the onset of the fault put on that segment (else the latest one before the verdict)
+        own = [
+            o for f, o in zip(faults, onsets, strict=True) if segment_of(f) == failure["segment"]
+        ]
+        earlier = [o for o in onsets if o <= at_s + 1e-9]
+        onset = min(own) if own else (max(earlier) if earlier else first_onset)
         detections.append(
             {
                 "segment": failure["segment"],
