@@ -264,6 +264,9 @@ def load_stored_gaits(
     problems: list[dict[str, str]] = []
     if not state_dir.is_dir():
         return gaits, problems
+    for stale in state_dir.glob(".*.npz.*.tmp"):  # a write killed before its rename
+        log.warning("stale_temporary_removed", file=str(stale))
+        stale.unlink(missing_ok=True)
     for path in sorted(state_dir.glob("*.npz")):
         try:
             stored = load(path)

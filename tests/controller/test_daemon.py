@@ -455,3 +455,13 @@ async def test_four_failed_segments_leave_it_immobile_with_the_reason(short_dir)
         refused = await request(path, "walk")
         assert refused["error"]["code"] == "refused" and "immobile" in refused["error"]["message"]
         assert {f["segment"] for f in status["failures"]} == {1, 2, 3, 4}
+
+
+async def test_a_killed_writes_temporary_file_is_removed_at_start(short_dir):
+    state = short_dir / "state"
+    state.mkdir()
+    stale = state / ".learned-01345.npz.abc123.tmp"
+    stale.write_bytes(b"half a file")
+    async with running(make_config(short_dir, "e2e-stale"), robot_on()) as (path, _task):
+        assert not stale.exists()
+        assert (await call(path, "status"))["gait_files_ignored"] == []

@@ -5,6 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 import zipfile
 
 import numpy as np
@@ -250,3 +254,36 @@ def test_a_saved_file_follows_the_umask(three, result, tmp_path):
     finally:
         os.umask(old)
     assert path.stat().st_mode & 0o777 == 0o640  # not mkstemp's 0600
+
+
+WRITER = """
+import sys, numpy as np
+from learning.mdp import GaitMDP
+from learning.store import save_gait
+from sim.params import RobotParams
+mdp = GaitMDP(RobotParams(n_segments=3))
+path = sys.argv[1]
+i = 0
+print("ready", flush=True)
+while True:  # rewrite the gait file over and over until killed
+    save_gait(path, mdp, [i % 6, 6 + i % 6], f"gait-{i}")
+    i += 1
+"""
+
+
+@pytest.mark.timeout(60)
+def test_a_writer_killed_with_sigkill_mid_write_leaves_a_good_file(tmp_path):
+    path = tmp_path / "learned-012.npz"
+    for attempt in range(5):
+        writer = subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, text=True
+        )
+        assert writer.stdout is not None
+        assert writer.stdout.readline().strip() == "ready"
+        time.sleep(0.2 + 0.13 * attempt)  # somewhere in the middle of some write
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+        stored = load(path)  # the last complete write, never a torn one
+        assert stored.kind == "gait" and (stored.name or "").startswith("gait-")
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name != path.name]
+    assert all(name.endswith(".tmp") for name in leftovers)  # at most the killed write's temp
