@@ -53,6 +53,10 @@ RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
 }
 
 
+#: Episodes run side by side when relearning (at least; ``recommended_parallel_episodes``).
+RELEARN_PARALLEL = 64
+
+
 def relearn_budget(working_segments: int) -> tuple[int, int]:
     """(trials, steps) for relearning over ``working_segments``."""
     return RELEARN_BUDGETS.get(working_segments, (DEFAULT_TRIALS, DEFAULT_STEPS))
@@ -91,7 +95,7 @@ def learn_in_worker(
     from learning.train import train  # noqa: PLC0415
     from learning.training import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
 
-    mdp = GaitMDP(params, working)
+    mdp = GaitMDP(params, working, dense=False)  # only the transitions visited: quick starts
     config = TrainConfig(
         algorithm="actor-critic-factored",
         trials=trials,
@@ -99,7 +103,11 @@ def learn_in_worker(
         alpha=DEFAULT_ALPHA,
         gamma=DEFAULT_GAMMA,
         seed=seed,
-        parallel_episodes=recommended_parallel_episodes(len(working)),
+        # relearning is short: wide lockstep rounds (fewer numpy calls); a worse gait than the
+        # references is not kept anyway
+        parallel_episodes=max(
+            RELEARN_PARALLEL if keep_best else 1, recommended_parallel_episodes(len(working))
+        ),
     )
     result = train(mdp, config)
     per_step, per_s = mdp.cycle_speed(result.greedy_cycle)
@@ -155,7 +163,7 @@ class LearnJob:
             "elapsed_s": round(elapsed, 1),
             "message": self.message,
             "gait": None if self.gait is None else self.gait.name,
-            "mm_per_step": None if self.result is None else round(self.result["mm_per_step"], 2),
+            "mm_per_step": None if self.result is None else round(self.result["mm_per_step"], 4),
             "mm_per_s": None if self.result is None else round(self.result["mm_per_s"], 1),
             "source": None if self.result is None else self.result["source"],
             "candidates_mm_per_step": None

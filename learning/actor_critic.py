@@ -149,7 +149,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from learning.mdp import DENSE_PAIRS_LIMIT, GaitMDP
+from learning.mdp import GaitMDP
 from learning.policy import START_STATE, greedy_gait
 from learning.training import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
 from sim.batch import transition_batch
@@ -364,7 +364,7 @@ class OutcomeCache:
         self.mdp = mdp
         self.requested = 0
         self.computed = 0
-        self.dense = mdp.n_states * mdp.n_states <= DENSE_PAIRS_LIMIT
+        self.dense = mdp.is_dense
         self._disp_table: FloatArray | None = None
         self._dur_table: FloatArray | None = None
         self._bits = capacity_log2

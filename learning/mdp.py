@@ -55,7 +55,11 @@ class GaitMDP:
         levels_deg: Sequence[float] = PAPER_LEVELS_DEG,
         rest_deg: float = 0.0,
         workers: int = 1,
+        dense: bool | None = None,
     ) -> None:
+        """``dense``: compute every transition up front (None: when there are at most
+        DENSE_PAIRS_LIMIT); False makes a learner compute only the ones it visits, which is
+        quicker for a short run on four segments (the table alone takes ~8 s there)."""
         self.params = params or RobotParams()
         n = self.params.n_segments
         self.working: tuple[int, ...] = tuple(range(n)) if working is None else tuple(working)
@@ -79,11 +83,21 @@ class GaitMDP:
         self.limp[list(self.working)] = False
         self._powers = self.n_levels ** np.arange(self.k, dtype=np.int64)
         self._level_array = np.array(self.levels_deg)
-        self._dense = self.n_states * self.n_states <= DENSE_PAIRS_LIMIT
+        fits = self.n_states * self.n_states <= DENSE_PAIRS_LIMIT
+        if dense and not fits:
+            raise ValueError(
+                f"{self.k} working segments make {self.n_states}^2 pairs: too many for dense tables"
+            )
+        self._dense = fits if dense is None else dense
         self._disp: FloatArray | None = None
         self._dur: FloatArray | None = None
         self._sparse: dict[int, tuple[float, float]] = {}
         self.computed_transitions = 0  # how many the kinematic model has been asked for
+
+    @property
+    def is_dense(self) -> bool:
+        """Whether the outcomes come from tables computed in full."""
+        return self._dense
 
     # ------------------------------------------------------------------------------- indexing
 

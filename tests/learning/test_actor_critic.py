@@ -29,6 +29,7 @@ from learning.actor_critic import (
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.policy import greedy_actions
+from learning.train import train
 from learning.training import TrainConfig
 from sim.params import RobotParams
 
@@ -475,3 +476,14 @@ def test_bad_config_values_are_rejected(three):
         train_actor_critic(three, TrainConfig(sigma_min=-1.0))
     with pytest.raises(ValueError, match="parallel_episodes must be at least 1"):
         TrainConfig(parallel_episodes=0)
+
+
+def test_a_sparse_mdp_learns_exactly_what_the_dense_one_does():
+    config = TrainConfig(
+        algorithm="actor-critic-factored", trials=200, steps=20, seed=3, parallel_episodes=8
+    )
+    dense = train(GaitMDP(RobotParams(n_segments=3)), config)
+    sparse = train(GaitMDP(RobotParams(n_segments=3), dense=False), config)
+    assert sparse.greedy_cycle == dense.greedy_cycle
+    assert np.array_equal(sparse.trial_rewards, dense.trial_rewards)
+    assert sparse.extra["cache"] == "hash" and dense.extra["cache"] == "dense"
