@@ -696,7 +696,26 @@ class Runtime:
             raise CommandError("refused", f"the robot is immobile: {self.reason}")
         if self.state is State.RELEARNING:
             raise CommandError("refused", "a new gait is being learned; walk when it is done")
-        name = args.get("gait") or self.gait_name or self.settings.default_gait
+        if (
+            args.get("gait") is None
+            and len(self.working) < self.n_segments
+            and gait_name(self.working) not in self.gaits
+            and self.settings.relearn.enabled
+        ):
+            # segments failed while standing: a gait for the ones that work comes first
+            if not self.torque_on:
+                await self._torque_on()
+            self._resume_walking = True
+            self.steps_left = args.get("steps")
+            await self._relearn()
+            return {"state": self.state.value, "gait": None, "steps": args.get("steps")}
+        default = gait_name(self.working) if len(self.working) < self.n_segments else None
+        name = (
+            args.get("gait")
+            or (default if default in self.gaits else None)
+            or self.gait_name
+            or self.settings.default_gait
+        )
         gait = self.gaits.get(name)
         if gait is None:
             known = ", ".join(sorted(self.gaits))

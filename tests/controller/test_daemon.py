@@ -465,3 +465,17 @@ async def test_a_killed_writes_temporary_file_is_removed_at_start(short_dir):
     async with running(make_config(short_dir, "e2e-stale"), robot_on()) as (path, _task):
         assert not stale.exists()
         assert (await call(path, "status"))["gait_files_ignored"] == []
+
+
+async def test_walking_after_a_failure_while_standing_first_learns_a_gait(short_dir):
+    robot = robot_on()
+    config = make_config(short_dir, "e2e-idle-fail", **QUICK_RELEARN)
+    async with running(config, robot) as (path, _task):
+        await call(path, "fault", action="inject", segment=3, kind="dead")
+        await asyncio.sleep(0.5)
+        status = await call(path, "status")
+        assert status["state"] == "idle" and status["working_segments"] == [0, 1, 2, 4, 5]
+        reply = await call(path, "walk")
+        assert reply["state"] == "relearning"
+        status = await wait_for_state(path, "walking", 60.0)
+        assert status["gait"]["name"] == "learned-01245"
