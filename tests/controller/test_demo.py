@@ -15,7 +15,8 @@ def test_demo_walks_loses_a_segment_walks_on_and_stops_the_daemon(capsys):
     out = capsys.readouterr().out
     assert "$ wormctl walk" in out and "$ wormctl stop" in out
     assert "$ wormctl fault inject 2 dead --segment" in out
-    assert "failure detected                   segment 2 (no_reply)" in out
+    # a dead segment shows as no reply, or (commanded to contract first) as not moving
+    assert re.search(r"failure detected +segment 2 \((no_reply|does_not_move)\)", out), out
     walked = re.search(r"walked \(true position\) +(\d+\.\d) mm", out)
     assert walked is not None and float(walked.group(1)) > 50.0, out
     after = re.search(r"speed on five segments +(-?\d+\.\d) mm/s", out)
