@@ -25,6 +25,9 @@ def workdir():
 
 def run(name: str, workdir: Path) -> dict[str, Any]:
     loaded = scenario.load_scenario_file(SCENARIOS / f"{name}.yaml")
+    # the wall-time target (resume_s_max: it includes the learning worker's time) belongs to the
+    # benchmark, bench/faults.py; the tests check what the shared clock makes deterministic
+    loaded["expect"].pop("resume_s_max", None)
     return scenario.run_scenario(loaded, workdir, workdir / "state")
 
 
