@@ -696,6 +696,9 @@ class Runtime:
             raise CommandError("refused", f"the robot is immobile: {self.reason}")
         if self.state is State.RELEARNING:
             raise CommandError("refused", "a new gait is being learned; walk when it is done")
+        steps = args.get("steps")
+        if steps is not None and steps < 1:
+            raise CommandError("bad_args", f"steps must be at least 1, got {steps}")
         if (
             args.get("gait") is None
             and len(self.working) < self.n_segments
@@ -720,9 +723,6 @@ class Runtime:
         if gait is None:
             known = ", ".join(sorted(self.gaits))
             raise CommandError("bad_args", f"unknown gait {name!r} (gaits: {known})")
-        steps = args.get("steps")
-        if steps is not None and steps < 1:
-            raise CommandError("bad_args", f"steps must be at least 1, got {steps}")
         if not self.torque_on:
             await self._torque_on()
         if self.state is not State.WALKING or name != self.gait_name:
