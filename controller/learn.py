@@ -20,7 +20,7 @@ import contextlib
 import multiprocessing
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,8 @@ DEFAULT_GAMMA = 0.7
 DEFAULT_BUDGET_S = 120.0
 #: How much nicer than the daemon the learning worker runs.
 WORKER_NICE = 10
+#: The worker reports the trials it has finished this often.
+PROGRESS_INTERVAL_S = 0.5
 
 
 #: The relearning budget (trials, steps per trial) per number of working segments: a few seconds
@@ -82,6 +84,7 @@ def learn_in_worker(
     seed: int,
     out_path: str,
     keep_best: bool = False,
+    progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Train and save (runs in the worker process); returns the gait and its speed.
 
@@ -109,7 +112,7 @@ def learn_in_worker(
             RELEARN_PARALLEL if keep_best else 1, recommended_parallel_episodes(len(working))
         ),
     )
-    result = train(mdp, config)
+    result = train(mdp, config, progress)
     per_step, per_s = mdp.cycle_speed(result.greedy_cycle)
     candidates = {"learned": (per_step, per_s, list(result.greedy_cycle))}
     if keep_best:
@@ -151,6 +154,7 @@ class LearnJob:
     result: dict[str, Any] | None = None
     gait: Gait | None = None
     ended_s: float | None = None
+    trials_done: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         elapsed = (self.ended_s or time.monotonic()) - self.started_s
@@ -158,6 +162,7 @@ class LearnJob:
             "state": self.state,
             "working_segments": list(self.working),
             "trials": self.trials,
+            "trials_done": self.trials if self.state == "done" else self.trials_done,
             "steps": self.steps,
             "budget_s": self.budget_s,
             "elapsed_s": round(elapsed, 1),
@@ -178,8 +183,19 @@ def _worker_main(connection: Any, *args: Any) -> None:
     # the worker runs at the daemon's priority.
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICE)
+    last = [0.0]
+
+    def progress(done: int) -> None:  # trials finished, at most twice a second
+        if time.monotonic() - last[0] >= PROGRESS_INTERVAL_S:
+            last[0] = time.monotonic()
+            connection.send(("progress", done))
+
     try:
-        connection.send(("ok", learn_in_worker(*args)))
+        params, working, trials, steps, seed, out_path, keep_best = args
+        result = learn_in_worker(
+            params, working, trials, steps, seed, out_path, keep_best=keep_best, progress=progress
+        )
+        connection.send(("ok", result))
     except BaseException as exc:  # everything goes back to the daemon as a message
         connection.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
@@ -205,25 +221,31 @@ async def run_learn_job(
         name="wormd-learn",
         daemon=True,
     )
-    answered: asyncio.Future[None] = loop.create_future()
+    messages: asyncio.Queue[tuple[str, Any]] = asyncio.Queue()
 
     def readable() -> None:
-        if not answered.done():
-            answered.set_result(None)
+        try:
+            messages.put_nowait(receiver.recv())
+        except (EOFError, OSError):
+            loop.remove_reader(receiver.fileno())  # the worker is gone: no more wake-ups
+            messages.put_nowait(("error", "the worker died"))
 
     try:
         os.makedirs(state_dir, exist_ok=True)  # a mkdir: not worth a thread
         process.start()
         sender.close()
         loop.add_reader(receiver.fileno(), readable)
+        deadline = loop.time() + job.budget_s
         try:
-            await asyncio.wait_for(answered, job.budget_s)
+            while True:
+                status, payload = await asyncio.wait_for(
+                    messages.get(), max(deadline - loop.time(), 0.0)
+                )
+                if status != "progress":
+                    break
+                job.trials_done = int(payload)
         finally:
             loop.remove_reader(receiver.fileno())
-        try:
-            status, payload = receiver.recv()
-        except EOFError:
-            status, payload = "error", f"the worker died (exit status {process.exitcode})"
     except TimeoutError:
         job.ended_s = time.monotonic()
         job.state = "over_budget"

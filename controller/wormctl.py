@@ -365,7 +365,8 @@ def format_status(status: Any) -> str:
         text = (
             f"learning: {_cell(learning.get('state'))} over segments "
             f"{' '.join(_cell(k) for k in learning.get('working_segments') or [])}, "
-            f"{_cell(learning.get('elapsed_s'))} s of {_cell(learning.get('budget_s'))} s"
+            f"{_cell(learning.get('elapsed_s'))} s of {_cell(learning.get('budget_s'))} s, "
+            f"{_cell(learning.get('trials_done'))} of {_cell(learning.get('trials'))} trials"
         )
         if learning.get("gait"):
             text += (

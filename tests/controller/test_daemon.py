@@ -320,6 +320,7 @@ async def test_learn_runs_beside_the_loop_and_adds_a_stored_gait(short_dir):
         status = await wait_for_learning(path)
         assert status["learning"]["state"] == "done", status["learning"]
         assert status["learning"]["gait"] == "learned-012345"
+        assert status["learning"]["trials_done"] == 200
         assert status["state"] == "walking"  # it kept walking all along
         assert status["loop"]["cycles"] > cycles_before
         assert (short_dir / "state" / "learned-012345.npz").is_file()
@@ -479,3 +480,20 @@ async def test_walking_after_a_failure_while_standing_first_learns_a_gait(short_
         assert reply["state"] == "relearning"
         status = await wait_for_state(path, "walking", 60.0)
         assert status["gait"]["name"] == "learned-01245"
+
+
+async def test_learning_reports_its_progress_and_stops_with_the_daemon(short_dir):
+    async with running(make_config(short_dir, "e2e-progress"), robot_on()) as (path, _task):
+        await call(path, "learn", budget_s=120)  # the paper's budget: ~25 s, not waited for
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 30.0
+        learning = {}
+        while loop.time() < end:
+            learning = (await call(path, "status"))["learning"]
+            if learning["trials_done"] > 0:
+                break
+            await asyncio.sleep(0.2)
+        assert learning["state"] == "running"
+        assert 0 < learning["trials_done"] < learning["trials"]
+    # the daemon stopped (exit 0, checked by running()) and took its worker with it
+    assert not list((short_dir / "state").glob("*.npz"))
