@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from controller.cliutil import OneLineParser
-from controller.wormctl import request_sync
+from controller.wormctl import request_sync, wait_for_daemon
 
 STARTUP_TIMEOUT_S = 30.0
 
@@ -47,21 +47,6 @@ def _status(socket: Path) -> dict[str, Any]:
         raise RuntimeError(f"status failed: {reply.get('error')}")
     result: dict[str, Any] = reply["result"]
     return result
-
-
-def _wait_for_daemon(socket: Path, daemon: subprocess.Popen[str]) -> None:
-    deadline = time.monotonic() + STARTUP_TIMEOUT_S
-    while time.monotonic() < deadline:
-        if daemon.poll() is not None:
-            raise RuntimeError(f"wormd exited with status {daemon.returncode} while starting")
-        if socket.exists():
-            try:
-                if request_sync(socket, "status", timeout_s=2.0).get("ok"):
-                    return
-            except OSError:
-                pass
-        time.sleep(0.1)
-    raise RuntimeError(f"wormd did not answer on {socket} within {STARTUP_TIMEOUT_S:.0f} s")
 
 
 def _watch_walk(socket: Path, seconds: float) -> tuple[dict[str, Any], dict[str, Any], float]:
@@ -107,7 +92,7 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
             command, stdout=log_file, stderr=subprocess.STDOUT, text=True, env=dict(os.environ)
         )
         try:
-            _wait_for_daemon(socket, daemon)
+            wait_for_daemon(socket, daemon, STARTUP_TIMEOUT_S)
             walk_args = ["walk"] + ([gait] if gait else [])
             print(f"$ wormctl {' '.join(walk_args)}")
             done = _wormctl(socket, *walk_args)

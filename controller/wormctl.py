@@ -56,6 +56,7 @@ import contextlib
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -234,6 +235,26 @@ def request_sync(
 ) -> dict[str, Any]:
     """:func:`request` for code without an event loop (not callable inside a running one)."""
     return asyncio.run(request(path, cmd, args, timeout_s))
+
+
+def wait_for_daemon(
+    path: Path | str, daemon: subprocess.Popen[Any], timeout_s: float = 30.0
+) -> None:
+    """Wait until the wormd process ``daemon`` answers ``status`` on ``path``.
+
+    Raises RuntimeError if it exits first or does not answer within ``timeout_s``.
+    """
+    socket_path = Path(path)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if daemon.poll() is not None:
+            raise RuntimeError(f"wormd exited with status {daemon.returncode} while starting")
+        if socket_path.exists():
+            with contextlib.suppress(OSError):
+                if request_sync(socket_path, "status", timeout_s=2.0).get("ok"):
+                    return
+        time.sleep(0.05)
+    raise RuntimeError(f"wormd did not answer on {socket_path} within {timeout_s:g} s")
 
 
 # ---- rendering -------------------------------------------------------------------------------

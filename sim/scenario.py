@@ -38,7 +38,6 @@ see steps and an injection through the socket would depend on how fast the harne
 
 from __future__ import annotations
 
-import contextlib
 import json
 import shutil
 import signal
@@ -110,21 +109,6 @@ def load_scenario_file(path: Path) -> dict[str, Any]:
     return data
 
 
-def _wait_socket(path: Path, daemon: subprocess.Popen[bytes]) -> None:
-    from controller.wormctl import request_sync  # noqa: PLC0415
-
-    end = time.monotonic() + STARTUP_S
-    while time.monotonic() < end:
-        if daemon.poll() is not None:
-            raise RuntimeError(f"wormd exited with status {daemon.returncode} while starting")
-        if path.exists():
-            with contextlib.suppress(OSError):
-                if request_sync(path, "status", timeout_s=2.0).get("ok"):
-                    return
-        time.sleep(0.05)
-    raise RuntimeError(f"wormd did not answer on {path}")
-
-
 def _period_s(segments: int) -> float:
     from controller.config import config_from_mapping, control_period_s  # noqa: PLC0415
 
@@ -133,7 +117,7 @@ def _period_s(segments: int) -> float:
 
 def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> dict[str, Any]:
     """Run one scenario; returns its result record."""
-    from controller.wormctl import request_sync  # noqa: PLC0415
+    from controller.wormctl import request_sync, wait_for_daemon  # noqa: PLC0415
 
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
@@ -184,7 +168,7 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
             )
-            _wait_socket(socket_path, daemon)
+            wait_for_daemon(socket_path, daemon, STARTUP_S)
             walk_args = {"gait": scenario["gait"]} if scenario.get("gait") else {}
             reply = request_sync(socket_path, "walk", walk_args)
             if not reply.get("ok"):

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from controller import daemon
-from controller.wormctl import request_sync
+from controller.wormctl import request_sync, wait_for_daemon
 
 
 @pytest.fixture
@@ -84,20 +84,6 @@ def test_a_port_that_does_not_exist_is_one_line_and_exit_1(short_dir, capsys):
     assert not (short_dir / "s.sock").exists()  # the socket went with it
 
 
-def _wait_for(path: Path, process: subprocess.Popen[str], timeout_s: float = 20.0) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        assert process.poll() is None, process.communicate()
-        if path.exists():
-            try:
-                if request_sync(path, "status", timeout_s=2.0)["ok"]:
-                    return
-            except OSError:
-                pass
-        time.sleep(0.1)
-    raise AssertionError(f"no daemon on {path}")
-
-
 @pytest.mark.timeout(90)
 def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
     """The product as on the robot: wormd on a tty, the servos in another process."""
@@ -130,7 +116,7 @@ def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
             text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
-        _wait_for(socket_path, wormd)
+        wait_for_daemon(socket_path, wormd, 20.0)
         for _ in range(100):  # a few cycles, so that every servo has been read since start
             status = request_sync(socket_path, "status")["result"]
             if status["loop"]["cycles"] >= 5:
