@@ -97,6 +97,11 @@ class _SegmentEvidence:
     suspect_reason: str | None = None
 
 
+def _median_of_others(values: dict[int, float], servo_id: int) -> float:
+    """The median of a segment's servos' values without ``servo_id``'s: its siblings'."""
+    return statistics.median(v for other, v in values.items() if other != servo_id)
+
+
 class HealthMonitor:
     """Judges every servo and segment from the evidence the runtime feeds it."""
 
@@ -275,9 +280,9 @@ class HealthMonitor:
         all_fresh = len(fresh) == len(segment.servos)
         if len(implied) >= 3 and (still or all_fresh):
             for sid, angle in implied.items():
-                others = [a for other, a in implied.items() if other != sid]
+                others = _median_of_others(implied, sid)
                 ev = self._servo[sid]
-                if abs(angle - statistics.median(others)) > s.stuck_deg:
+                if abs(angle - others) > s.stuck_deg:
                     ev.off_siblings += 1
                     if ev.off_siblings >= s.stuck_cycles:
                         return self._fail(
@@ -285,7 +290,7 @@ class HealthMonitor:
                             (sid,),
                             "stuck",
                             f"servo {sid}: stuck at {angle:.0f} deg of segment angle while its "
-                            f"segment is at {statistics.median(others):.0f} deg",
+                            f"segment is at {others:.0f} deg",
                         )
                 else:
                     ev.off_siblings = 0
@@ -383,7 +388,7 @@ class HealthMonitor:
             else:
                 seg_ev.weak_steps = 0
         for sid, load in loads.items():
-            others = statistics.median(v for other, v in loads.items() if other != sid)
+            others = _median_of_others(loads, sid)
             ev = self._servo[sid]
             if others >= s.press_min_load_ma:
                 if load < s.weak_ratio * others:

@@ -559,27 +559,41 @@ class Runtime:
         trials, steps = relearn_budget(len(self.working))
         trials = self.settings.relearn.trials or trials
         steps = self.settings.relearn.steps or steps
-        job = LearnJob(self.working, trials, steps, self.settings.relearn.budget_s)
-        self.learn_job = job
         working = self.working
+
+        def finished(job: LearnJob) -> None:
+            if self.state is not State.RELEARNING or self.working != working:
+                return  # stopped, or another failure started another run
+            if job.gait is not None:
+                self._resume(job.gait.name, "learned")
+            else:
+                self.state = State.HOLDING
+                self.reason = job.message
+
+        self._start_learning(
+            LearnJob(working, trials, steps, self.settings.relearn.budget_s), True, finished
+        )
+        log.warning("relearning", working=list(working), trials=trials, steps=steps)
+
+    def _start_learning(
+        self, job: LearnJob, keep_best: bool, then: Callable[[LearnJob], None] | None = None
+    ) -> None:
+        """Run ``job`` in its worker; its gait joins the known ones, then ``then(job)``."""
+        self.learn_job = job
 
         def finished(task: asyncio.Task[LearnJob]) -> None:
             if task.cancelled():
                 return
             if job.gait is not None:
                 self.gaits[job.gait.name] = job.gait
-                if self.state is State.RELEARNING and self.working == working:
-                    self._resume(job.gait.name, "learned")
-            elif self.state is State.RELEARNING and self.working == working:
-                self.state = State.HOLDING
-                self.reason = job.message
+            if then is not None:
+                then(job)
 
         self._learn_task = asyncio.create_task(
-            run_learn_job(job, self.settings.params, self.settings.state_dir, keep_best=True),
-            name="relearn",
+            run_learn_job(job, self.settings.params, self.settings.state_dir, keep_best=keep_best),
+            name="learn",
         )
         self._learn_task.add_done_callback(finished)
-        log.warning("relearning", working=list(working), trials=trials, steps=steps)
 
     def _cancel_learning(self) -> None:
         if self._learn_task is not None and not self._learn_task.done():
@@ -815,16 +829,7 @@ class Runtime:
         if not budget > 0 or trials < 1 or steps < 1:
             raise CommandError("bad_args", "budget_s must be positive, trials and steps at least 1")
         job = LearnJob(self.working, trials, steps, budget)
-        self.learn_job = job
-
-        def finished(task: asyncio.Task[LearnJob]) -> None:
-            if not task.cancelled() and job.gait is not None:
-                self.gaits[job.gait.name] = job.gait
-
-        self._learn_task = asyncio.create_task(
-            run_learn_job(job, self.settings.params, self.settings.state_dir), name="learn"
-        )
-        self._learn_task.add_done_callback(finished)
+        self._start_learning(job, keep_best=False)
         log.info("learn", working=list(self.working), trials=trials, budget_s=budget)
         return job.as_dict()
 
