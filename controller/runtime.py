@@ -95,12 +95,13 @@ class State(enum.StrEnum):
     ESTOP = "estop"
 
 
-def _percentile(values: collections.deque[float], q: float) -> float:
+def _percentiles(values: collections.deque[float], *qs: float) -> list[float]:
+    """The ``qs`` quantiles of ``values`` (nearest rank), sorting them once."""
     if not values:
-        return 0.0
+        return [0.0] * len(qs)
     ordered = sorted(values)
-    index = min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))
-    return ordered[index]
+    n = len(ordered)
+    return [ordered[min(n - 1, max(0, math.ceil(q * n) - 1))] for q in qs]
 
 
 @dataclass
@@ -121,14 +122,19 @@ class LoopStats:
     cpu_s: float = 0.0
     overrun_streak: int = 0
 
+    def cycle_p99_ms(self) -> float:
+        return round(1000 * _percentiles(self.durations_s, 0.99)[0], 3)
+
     def as_dict(self) -> dict[str, Any]:
+        cycle_p50, cycle_p99 = _percentiles(self.durations_s, 0.50, 0.99)
+        jitter_p50, jitter_p99 = _percentiles(self.jitters_s, 0.50, 0.99)
         return {
             "period_s": round(self.period_s, 6),
             "cycles": self.cycles,
-            "cycle_p50_ms": round(1000 * _percentile(self.durations_s, 0.50), 3),
-            "cycle_p99_ms": round(1000 * _percentile(self.durations_s, 0.99), 3),
-            "jitter_p50_ms": round(1000 * _percentile(self.jitters_s, 0.50), 3),
-            "jitter_p99_ms": round(1000 * _percentile(self.jitters_s, 0.99), 3),
+            "cycle_p50_ms": round(1000 * cycle_p50, 3),
+            "cycle_p99_ms": round(1000 * cycle_p99, 3),
+            "jitter_p50_ms": round(1000 * jitter_p50, 3),
+            "jitter_p99_ms": round(1000 * jitter_p99, 3),
             "overruns": self.overruns,
             "skipped_periods": self.skipped_periods,
             "cpu_ms_per_cycle": round(1000 * self.cpu_s / self.cycles, 3) if self.cycles else 0.0,
@@ -964,7 +970,7 @@ class Runtime:
                 None if math.isnan(s.angle_deg) else round(s.angle_deg, 1) for s in self.segments
             ],
             "gripping": [s.gripping for s in self.segments],
-            "cycle_p99_ms": self.stats.as_dict()["cycle_p99_ms"],
+            "cycle_p99_ms": self.stats.cycle_p99_ms(),
             "overruns": self.stats.overruns,
         }
         if self.sim_robot is not None:
