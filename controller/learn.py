@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 import time
@@ -55,13 +56,68 @@ RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
 }
 
 
+#: The budget when relearning starts warm (``learning.warm``: from the policy or the gait the robot
+#: walked before this failure): up to four working segments half the cold one does as well, as
+#: measured for the working sets of one and two failures (see EXPERIMENTS.md).
+WARM_RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
+    3: (1500, 40),
+    4: (2000, 80),
+    5: (5000, 140),
+    6: (10_000, 140),
+}
+
+
 #: Episodes run side by side when relearning (at least; ``recommended_parallel_episodes``).
 RELEARN_PARALLEL = 64
 
 
-def relearn_budget(working_segments: int) -> tuple[int, int]:
-    """(trials, steps) for relearning over ``working_segments``."""
-    return RELEARN_BUDGETS.get(working_segments, (DEFAULT_TRIALS, DEFAULT_STEPS))
+def relearn_budget(working_segments: int, warm: bool = False) -> tuple[int, int]:
+    """(trials, steps) for relearning over ``working_segments``, starting warm or cold."""
+    budgets = WARM_RELEARN_BUDGETS if warm else RELEARN_BUDGETS
+    return budgets.get(working_segments, (DEFAULT_TRIALS, DEFAULT_STEPS))
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """What the robot knew before relearning: the gait it walked and, if it was learned, the
+    file of its policy (``learning.warm`` turns either into starting tables)."""
+
+    gait_name: str
+    cycle_deg: tuple[tuple[float, ...], ...]
+    policy_path: str | None = None
+
+
+def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str | None, list[str]]:
+    """(initial tables, where they came from, why a source was passed over) for ``mdp``.
+
+    The stored policy comes first; a policy that cannot be projected (another robot, a gait
+    file without tables, a corrupt file) falls back to the gait, and a gait off the levels to a
+    cold start. Runs in the worker.
+    """
+    from learning.store import load  # noqa: PLC0415 - the worker imports what it needs
+    from learning.warm import gait_policy, project_policy  # noqa: PLC0415
+
+    passed_over: list[str] = []
+    if warm.policy_path is not None:
+        try:
+            stored = load(warm.policy_path)
+            if stored.algorithm != "actor-critic-factored" or "value" not in stored.arrays:
+                raise ValueError("it holds a gait, not a factored Actor-Critic's tables")
+            return (
+                project_policy(stored.make_mdp(), stored.arrays, mdp),
+                f"policy {Path(warm.policy_path).stem}",
+                passed_over,
+            )
+        except Exception as exc:  # a file that cannot serve: the gait still can
+            passed_over.append(f"policy {warm.policy_path}: {exc}")
+    try:
+        from sim.gaits import Gait  # noqa: PLC0415
+
+        cycle = mdp.gait_states(Gait(warm.gait_name, warm.cycle_deg))
+        return gait_policy(mdp, cycle), f"gait {warm.gait_name}", passed_over
+    except ValueError as exc:
+        passed_over.append(f"gait {warm.gait_name}: {exc}")
+    return None, None, passed_over
 
 
 def mask_name(working: Sequence[int]) -> str:
@@ -85,20 +141,24 @@ def learn_in_worker(
     out_path: str,
     keep_best: bool = False,
     progress: Callable[[int], None] | None = None,
+    warm: WarmStart | None = None,
 ) -> dict[str, Any]:
     """Train and save (runs in the worker process); returns the gait and its speed.
 
     With ``keep_best`` the learned gait is compared in the model with the two reference gaits
     laid onto the working segments (``learning.baselines``), and the fastest in mm per step is
     kept: a short relearning run can then never leave the robot slower than a known gait.
+    ``warm``: start from what the robot knew (``warm_tables``) with a narrow deviation.
     """
     from learning.baselines import baselines  # noqa: PLC0415 - the worker imports what it needs
     from learning.mdp import GaitMDP  # noqa: PLC0415
-    from learning.store import save_gait, save_result  # noqa: PLC0415
+    from learning.store import save_result  # noqa: PLC0415
     from learning.train import train  # noqa: PLC0415
     from learning.training import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
+    from learning.warm import WARM_SIGMA_INIT, follow_cycle  # noqa: PLC0415
 
     mdp = GaitMDP(params, working, dense=False)  # only the transitions visited: quick starts
+    initial, warm_source, passed_over = (None, None, []) if warm is None else warm_tables(mdp, warm)
     config = TrainConfig(
         algorithm="actor-critic-factored",
         trials=trials,
@@ -106,13 +166,14 @@ def learn_in_worker(
         alpha=DEFAULT_ALPHA,
         gamma=DEFAULT_GAMMA,
         seed=seed,
+        sigma_init=None if initial is None else WARM_SIGMA_INIT,
         # relearning is short: wide lockstep rounds (fewer numpy calls); a worse gait than the
         # references is not kept anyway
         parallel_episodes=max(
             RELEARN_PARALLEL if keep_best else 1, recommended_parallel_episodes(len(working))
         ),
     )
-    result = train(mdp, config, progress)
+    result = train(mdp, config, progress, initial=initial)
     per_step, per_s = mdp.cycle_speed(result.greedy_cycle)
     candidates = {"learned": (per_step, per_s, list(result.greedy_cycle))}
     if keep_best:
@@ -124,10 +185,16 @@ def learn_in_worker(
             )
     source = max(candidates, key=lambda name: candidates[name][0])
     per_step, per_s, cycle = candidates[source]
-    if source == "learned":
-        save_result(out_path, mdp, result)
-    else:
-        save_gait(out_path, mdp, cycle, gait_name(working))
+    if source != "learned":  # the tables are kept too (online refinement starts from them),
+        # walking the kept gait on its own states
+        follow_cycle(mdp, result.arrays["mean"], cycle)
+        result = dataclasses.replace(
+            result,
+            greedy_cycle=list(cycle),
+            greedy_path=list(cycle),
+            extra=result.extra | {"kept": source},
+        )
+    save_result(out_path, mdp, result)
     cycle_deg = mdp.angles_deg(cycle).reshape(-1, params.n_segments).tolist()
     return {
         "cycle_deg": cycle_deg,
@@ -137,6 +204,8 @@ def learn_in_worker(
         "candidates_mm_per_step": {name: value[0] for name, value in candidates.items()},
         "wall_s": result.wall_s,
         "table_bytes": result.table_bytes,
+        "warm_start": warm_source,
+        "warm_start_passed_over": passed_over,
     }
 
 
@@ -148,6 +217,7 @@ class LearnJob:
     trials: int
     steps: int
     budget_s: float
+    warm: WarmStart | None = None
     started_s: float = field(default_factory=time.monotonic)
     state: str = "running"  # running, done, failed, over_budget
     message: str | None = None
@@ -171,6 +241,7 @@ class LearnJob:
             "mm_per_step": None if self.result is None else round(self.result["mm_per_step"], 4),
             "mm_per_s": None if self.result is None else round(self.result["mm_per_s"], 1),
             "source": None if self.result is None else self.result["source"],
+            "warm_start": None if self.result is None else self.result.get("warm_start"),
             "candidates_mm_per_step": None
             if self.result is None
             else {k: round(v, 2) for k, v in self.result["candidates_mm_per_step"].items()},
@@ -191,9 +262,17 @@ def _worker_main(connection: Any, *args: Any) -> None:
             connection.send(("progress", done))
 
     try:
-        params, working, trials, steps, seed, out_path, keep_best = args
+        params, working, trials, steps, seed, out_path, keep_best, warm = args
         result = learn_in_worker(
-            params, working, trials, steps, seed, out_path, keep_best=keep_best, progress=progress
+            params,
+            working,
+            trials,
+            steps,
+            seed,
+            out_path,
+            keep_best=keep_best,
+            progress=progress,
+            warm=warm,
         )
         connection.send(("ok", result))
     except BaseException as exc:  # everything goes back to the daemon as a message
@@ -217,7 +296,17 @@ async def run_learn_job(
     receiver, sender = context.Pipe(duplex=False)
     process = context.Process(
         target=_worker_main,
-        args=(sender, params, job.working, job.trials, job.steps, seed, str(out), keep_best),
+        args=(
+            sender,
+            params,
+            job.working,
+            job.trials,
+            job.steps,
+            seed,
+            str(out),
+            keep_best,
+            job.warm,
+        ),
         name="wormd-learn",
         daemon=True,
     )
@@ -277,6 +366,8 @@ async def run_learn_job(
         "learned",
         gait=job.gait.name,
         source=payload["source"],
+        warm_start=payload["warm_start"],
+        warm_start_passed_over=payload["warm_start_passed_over"] or None,
         mm_per_step=round(payload["mm_per_step"], 2),
         wall_s=round(payload["wall_s"], 1),
     )

@@ -143,6 +143,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -606,10 +607,13 @@ def train_actor_critic(
     config: TrainConfig,
     progress: Progress | None = None,
     settings: ActorCriticSettings | None = None,
+    initial: Mapping[str, AnyArray] | None = None,
 ) -> TrainResult:
     """Train the paper's (or the factored) Actor-Critic on ``mdp`` as ``config`` says.
 
     ``settings`` overrides what ``ActorCriticSettings.from_config(config, mdp)`` would choose.
+    ``initial`` (a warm start, ``learning.warm``) gives the starting ``mean`` and ``value``
+    tables instead of random means and zero values; the deviations start at ``sigma_init``.
     """
     _check_form(config.algorithm)
     if settings is None:
@@ -628,6 +632,12 @@ def train_actor_critic(
         "sigma": np.full(shape, settings.sigma_init, dtype=dtypes["sigma"]),
         "value": np.zeros(mdp.n_states, dtype=dtypes["value"]),
     }
+    if initial is not None:
+        for name, wanted in (("mean", shape), ("value", (mdp.n_states,))):
+            given = np.asarray(initial[name])
+            if given.shape != wanted:
+                raise ValueError(f"initial {name} table has shape {given.shape}, expected {wanted}")
+            tables[name][...] = np.clip(given, 0.0, mean_max) if name == "mean" else given
     mean, sigma, value = tables["mean"], tables["sigma"], tables["value"]
     powers = mdp.n_levels ** np.arange(mdp.k, dtype=np.int64)
     cache = OutcomeCache(mdp)

@@ -14,7 +14,7 @@ gait's speed in both units the project uses.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from learning.actor_critic import FORMS, train_actor_critic
@@ -22,10 +22,22 @@ from learning.mdp import GaitMDP
 from learning.training import ALGORITHMS, Progress, TrainConfig, TrainResult
 
 
-def train(mdp: GaitMDP, config: TrainConfig, progress: Progress | None = None) -> TrainResult:
-    """Train ``config.algorithm`` on ``mdp``; ``progress`` is called with the trials done."""
+def train(
+    mdp: GaitMDP,
+    config: TrainConfig,
+    progress: Progress | None = None,
+    initial: Mapping[str, Any] | None = None,
+) -> TrainResult:
+    """Train ``config.algorithm`` on ``mdp``; ``progress`` is called with the trials done.
+
+    ``initial``: a warm start for the factored Actor-Critic (``learning.warm``).
+    """
+    if initial is not None and config.algorithm != "actor-critic-factored":
+        raise ValueError(
+            f"a warm start is offered for the factored form only, not {config.algorithm}"
+        )
     if config.algorithm in FORMS:
-        return train_actor_critic(mdp, config, progress)
+        return train_actor_critic(mdp, config, progress, initial=initial)
     if config.algorithm == "q-learning":
         module = importlib.import_module("learning.qlearning")
         result: TrainResult = module.train_q(mdp, config, progress)

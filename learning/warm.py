@@ -1,0 +1,99 @@
+"""Warm starts: the factored Actor-Critic's tables for a new working set, from what is known.
+
+When a segment fails the daemon relearns over the segments left. It need not start from nothing:
+
+* ``project_policy``: a policy learned for a larger working set (the one the robot walked with
+  before this failure) is projected onto the smaller one. A state of the new set is the old
+  state with the newly failed segments at their rest level; its actor means (for the segments
+  that still work) and its critic value are taken from there. The newly failed segments rest
+  limp in both models, so the projected state is physically the nearest the old model knew.
+* ``gait_policy``: a gait without tables (a reference gait, or one kept because it beat the
+  learner) becomes a policy: every state heads for the successor of the gait state nearest to
+  it (fewest level changes, ties to the earlier gait step), so from anywhere the greedy walk
+  joins the gait's cycle. Critic values start at zero.
+
+Either way the learner then starts with a narrow deviation (``WARM_SIGMA_INIT`` levels instead of
+half the axis): it searches around the known gait instead of re-exploring the whole space, which
+is what makes a warm relearning both faster (fewer distinct transitions to compute) and at least
+as good as the gait it started from (``learn_in_worker`` keeps the best of the candidates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from learning.mdp import GaitMDP
+
+AnyArray = npt.NDArray[Any]
+IntArray = npt.NDArray[np.int64]
+
+#: The deviation (level indices) a warm-started learner starts from.
+WARM_SIGMA_INIT = 1.0
+
+
+def _rest_level(mdp: GaitMDP) -> int:
+    """Index of the level nearest to the rest angle (where a limp segment sits)."""
+    levels = np.asarray(mdp.levels_deg)
+    return int(np.argmin(np.abs(levels - mdp.rest_deg)))
+
+
+def project_policy(
+    old: GaitMDP, arrays: Mapping[str, AnyArray], new: GaitMDP
+) -> dict[str, AnyArray]:
+    """Factored tables (``mean`` (S, k), ``value`` (S,)) for ``new`` from ``old``'s ``arrays``.
+
+    ``new`` must work a subset of ``old``'s segments, with the same levels and robot.
+    """
+    missing = set(new.working) - set(old.working)
+    if missing:
+        raise ValueError(
+            f"cannot project a policy for segments {list(old.working)} onto "
+            f"{list(new.working)}: segments {sorted(missing)} were not in it"
+        )
+    if tuple(old.levels_deg) != tuple(new.levels_deg) or old.params != new.params:
+        raise ValueError("cannot project a policy learned for other levels or another robot")
+    mean = np.asarray(arrays["mean"], dtype=np.float64)
+    value = np.asarray(arrays["value"], dtype=np.float64)
+    if mean.shape != (old.n_states, old.k) or value.shape != (old.n_states,):
+        raise ValueError(
+            f"expected factored tables of shapes ({old.n_states}, {old.k}) and "
+            f"({old.n_states},), got {mean.shape} and {value.shape}"
+        )
+    states = np.arange(new.n_states, dtype=np.int64)
+    new_levels = new.levels_array(states)
+    old_levels = np.full((new.n_states, old.k), _rest_level(old), dtype=np.int64)
+    columns = [old.working.index(segment) for segment in new.working]
+    old_levels[:, columns] = new_levels
+    old_states = old_levels @ (old.n_levels ** np.arange(old.k, dtype=np.int64))
+    return {
+        "mean": mean[old_states][:, columns].copy(),
+        "value": value[old_states].copy(),
+    }
+
+
+def gait_policy(mdp: GaitMDP, cycle: Sequence[int]) -> dict[str, AnyArray]:
+    """Factored tables for ``mdp`` that follow the gait ``cycle`` (states of ``mdp``)."""
+    if not cycle:
+        raise ValueError("an empty gait gives no policy")
+    gait = np.asarray(cycle, dtype=np.int64)
+    gait_levels = mdp.levels_array(gait)  # (C, k)
+    successors = mdp.levels_array(np.roll(gait, -1)).astype(np.float64)
+    levels = mdp.levels_array(np.arange(mdp.n_states, dtype=np.int64))  # (S, k)
+    distance = np.abs(levels[:, None, :] - gait_levels[None, :, :]).sum(axis=2)  # (S, C)
+    nearest = np.argmin(distance, axis=1)  # ties: the earlier gait step
+    return {
+        "mean": successors[nearest],
+        "value": np.zeros(mdp.n_states),
+    }
+
+
+def follow_cycle(mdp: GaitMDP, mean: AnyArray, cycle: Sequence[int]) -> None:
+    """Set the actor means (``mean``, (S, k), in place) of ``cycle``'s states to their successors
+    in it, so that the tables walk ``cycle`` once on it (a gait kept over the learned one, or a
+    gait switched to while refining)."""
+    states = np.asarray(cycle, dtype=np.int64)
+    mean[states] = mdp.levels_array(np.roll(states, -1))
