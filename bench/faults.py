@@ -17,6 +17,9 @@ JSON object on stdout (a line per scenario on stderr). Each scenario runs ``worm
 * ``speed_fraction_k3`` / ``_k4``: the relearned gait's model speed over the exact optimum for
   that working set (three-fail, two-fail); ``k5_speed_vs_best_baseline``: over the faster of the
   two-motion gait and the regressive wave for those five segments (the dead-* scenarios);
+* ``refinement``: for the ``refine-*`` scenarios (the onboard model says 250 mm, the pipe is
+  narrower or wider), the true speed right after resuming and over the last 20 s, and the gait
+  switches, trials and exploring excursions of the online refinement;
 * ``scenarios``: every per-scenario result.
 """
 
@@ -117,6 +120,17 @@ def main(argv: list[str] | None = None) -> int:
         ):
             ratios.append(r["learned_mm_per_step"] / best_baseline_k5(6, r["working_segments"]))
     report["k5_speed_vs_best_baseline"] = min(ratios) if ratios else None
+    refined = {n: r for n, r in results.items() if n.startswith("refine-")}
+    report["refinement"] = {
+        name: {
+            "speed_after_resume_mm_per_s": r["speed_after_mm_per_s"],
+            "speed_end_mm_per_s": r["speed_end_mm_per_s"],
+            "switches": len(r["refinements"]),
+            "trials": (r["refinement"] or {}).get("trials"),
+            "excursions": (r["refinement"] or {}).get("excursions"),
+        }
+        for name, r in refined.items()
+    }
     report["scenarios_passed"] = sum(r["passed"] for r in results.values())
     report["scenarios_run"] = len(results)
     report["scenarios"] = results

@@ -7,8 +7,11 @@ for the adapter. Replies are found with the protocol's framer (which hunts for t
 garbage) and must come from the servo that was asked, for the memory that was asked for, with a
 valid checksum and plausible values; anything else is counted and the request is retried, up to a
 bound. Nothing a servo or the line does raises out of :meth:`Bus.transact`: a failure is a counted,
-logged event in the result. Only a dead port (:class:`TransportError`) propagates, because the
-caller has to react to that.
+logged event in the result. Only a lost port propagates, as :class:`BusLostError`, because the
+caller has to react to that: any failure of the transport (pyserial's ``SerialException``, an
+``OSError`` such as EIO from an unplugged USB adapter). The bus then closes the port (so that the
+re-plugged adapter gets its device node back) and refuses every call with ``BusLostError`` until
+:meth:`Bus.reopen` has opened the line again, in a worker thread.
 
 A control cycle (:meth:`Bus.cycle`) is one long packet with every goal position followed by one
 read per servo, per a :class:`ReadPlan`: the whole present block (Flags 0x09) or just the registers
@@ -18,15 +21,16 @@ the loop needs (Flags 0x0F, one contiguous span).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Final
 
 import structlog
 
 from controller import protocol as proto
-from controller.errors import ProtocolError
+from controller.errors import BusLostError, ProtocolError, TransportError
 from controller.transport import Transport
 
 log = structlog.get_logger(__name__)
@@ -181,8 +185,19 @@ class CycleResult:
 class Bus:
     """Owns the half-duplex line: at most one transaction is ever in flight."""
 
-    def __init__(self, transport: Transport, config: BusConfig | None = None) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        config: BusConfig | None = None,
+        *,
+        reopen: Callable[[], Transport] | None = None,
+    ) -> None:
+        """``reopen`` opens the line again after a loss (it may block: it runs in a thread)."""
         self.transport = transport
+        self._reopen = reopen
+        #: Why the line is down (None while it is up): every call raises BusLostError until
+        #: :meth:`reopen` succeeds.
+        self.lost_error: str | None = None
         self.config = config or BusConfig()
         if transport.baud != self.config.baud:
             log.warning("baud_mismatch", transport=transport.baud, config=self.config.baud)
@@ -225,6 +240,53 @@ class Bus:
             similar_suppressed=suppressed,
         )
 
+    # ----------------------------------------------------------------------------- the line
+
+    @property
+    def lost(self) -> bool:
+        """True from a failure of the transport until :meth:`reopen` has succeeded."""
+        return self.lost_error is not None
+
+    @contextlib.contextmanager
+    def _on_the_line(self) -> Iterator[None]:
+        """Turn a failure of the transport into :class:`BusLostError` (and refuse while lost)."""
+        if self.lost_error is not None:
+            raise BusLostError(f"the bus on {self.transport.name} is lost: {self.lost_error}")
+        try:
+            yield
+        except BusLostError:
+            raise
+        except (TransportError, OSError) as exc:  # pyserial's SerialException is an OSError
+            self.lost_error = str(exc) or type(exc).__name__
+            with contextlib.suppress(Exception):  # let go of the device node: a re-plugged
+                self.transport.close()  # adapter gets it back
+            raise BusLostError(
+                f"the bus on {self.transport.name} is lost: {self.lost_error}"
+            ) from exc
+
+    async def reopen(self) -> None:
+        """Open the line again (in a worker thread: opening a tty may take a while) and use it.
+
+        Raises :class:`BusLostError` if it cannot be opened (the bus stays lost).
+        """
+        if self._reopen is None:
+            raise BusLostError(f"the bus on {self.transport.name} has no way to reopen its port")
+        loop = asyncio.get_running_loop()
+        opening = loop.run_in_executor(None, self._reopen)
+        try:
+            transport = await asyncio.shield(opening)
+        except asyncio.CancelledError:
+            opening.add_done_callback(_close_unused)  # the thread cannot be stopped part way
+            raise
+        except (TransportError, OSError) as exc:
+            raise BusLostError(f"cannot reopen {self.transport.name}: {exc}") from exc
+        with contextlib.suppress(Exception):
+            self.transport.close()
+        self.transport = transport
+        self._framer.clear()
+        self._line_free_at = 0.0
+        self.lost_error = None
+
     # ----------------------------------------------------------------------------- transactions
 
     async def send(self, packet: bytes) -> None:
@@ -233,10 +295,11 @@ class Bus:
         servo_id = decoded.servo_id if isinstance(decoded, proto.CommandPacket) else None
         if isinstance(decoded, proto.CommandPacket) and proto.expected_reply_bytes(decoded):
             raise ProtocolError("send() is for packets without a reply; use transact()")
-        async with self._lock:
-            await self._write(packet, servo_id)
-            if self.config.echo:
-                await self._consume_echo(packet, servo_id)
+        with self._on_the_line():
+            async with self._lock:
+                await self._write(packet, servo_id)
+                if self.config.echo:
+                    await self._consume_echo(packet, servo_id)
 
     async def _consume_echo(self, packet: bytes, servo_id: int | None) -> None:
         # An echoing adapter returns the packet while it goes out; take it off the line now so
@@ -272,8 +335,13 @@ class Bus:
         """Send ``request`` and wait for its reply (or ACK), retrying up to the configured bound
         (or ``retries``, for a read that must not take long, such as probing a dead servo).
 
-        Never raises for anything a servo or the line did; see :class:`Transaction`.
+        Never raises for anything a servo or the line did (see :class:`Transaction`), only
+        :class:`BusLostError` when the port itself fails.
         """
+        with self._on_the_line():
+            return await self._transact(request, retries)
+
+    async def _transact(self, request: bytes, retries: int | None) -> Transaction:
         bound = self.config.retries if retries is None else retries
         decoded = proto.decode_command(request)
         if not isinstance(decoded, proto.CommandPacket) or decoded.servo_id == proto.BROADCAST_ID:
@@ -442,3 +510,9 @@ class Bus:
 
     def close(self) -> None:
         self.transport.close()
+
+
+def _close_unused(opening: asyncio.Future[Transport]) -> None:
+    """A port opened for a reopen nobody waits for any more: close it."""
+    if not opening.cancelled() and opening.exception() is None:
+        opening.result().close()

@@ -63,6 +63,7 @@ __all__ = [
     "LoggingConfig",
     "LoopConfig",
     "ModelConfig",
+    "RefineConfig",
     "RelearnConfig",
     "RobotConfig",
     "SafetyConfig",
@@ -520,7 +521,16 @@ class RobotConfig(_Section):
 
 @dataclass(frozen=True)
 class BusSection(_Section):
-    """The RS485 line (the ``bus`` section); :meth:`bus_config` is what the bus takes."""
+    """The RS485 line (the ``bus`` section); :meth:`bus_config` is what the bus takes.
+
+    A lost port (the USB adapter unplugged, the tty answering EIO: an error of the port itself,
+    not a servo that does not answer) does not end the daemon: the loop stops sending, the servos
+    hold their last goals with torque on, walking pauses (``holding``) and the port is reopened
+    every ``reconnect_interval_s``, in a worker thread, while the loop keeps its period and the
+    watchdog is pinged. Once it opens, the servos are taken over as at start (torque on, read
+    whole, goals = the angles read). ``lost_exit_s`` > 0 gives up after that long lost: exit
+    status 1, and systemd restarts wormd.
+    """
 
     port: str = field(
         default=SIM_PORT,
@@ -561,12 +571,36 @@ class BusSection(_Section):
     low_latency: bool = field(
         default=True, metadata=_spec("ASYNC_LOW_LATENCY on the tty (no 16 ms FTDI latency)")
     )
+    reconnect_interval_s: float = field(
+        default=1.0,
+        metadata=_spec(
+            "while the port is lost (adapter unplugged, EIO) the robot holds its last goals and "
+            "the port is reopened this often",
+            low=0.05,
+            high=60.0,
+        ),
+    )
+    lost_exit_s: float = field(
+        default=0.0,
+        metadata=_spec(
+            "after the port has been lost this long, wormd exits with status 1 (so that "
+            "systemd restarts it); 0: retry for ever",
+            low=0.0,
+        ),
+    )
 
     def _check(self) -> None:
         try:
             self.bus_config()
         except ValueError as exc:
             raise _KeyPathError((), str(exc)) from None
+        if 0 < self.lost_exit_s < self.reconnect_interval_s:
+            raise _KeyPathError(
+                ("lost_exit_s",),
+                f"{self.lost_exit_s:g} s gives up before the first reconnection attempt "
+                f"(bus.reconnect_interval_s is {self.reconnect_interval_s:g} s); make it 0 "
+                f"(retry for ever) or at least {self.reconnect_interval_s:g}",
+            )
 
     def bus_config(self) -> BusConfig:
         """The line parameters :class:`~controller.bus.Bus` takes."""
@@ -812,6 +846,42 @@ class RelearnConfig(_Section):
         default=None,
         metadata=_spec("steps per trial; null: by the number of working segments", low=1),
     )
+    warm_start: bool = field(
+        default=True,
+        metadata=_spec(
+            "start from the policy or gait walked before the failure (else from nothing)"
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class RefineConfig(_Section):
+    """Online refinement of a learned gait from measured steps (``controller.refine``)."""
+
+    enabled: bool = field(
+        default=True, metadata=_spec("keep learning from measured progress while walking")
+    )
+    explore_every_steps: int = field(
+        default=12, metadata=_spec("gait steps between two exploring excursions", low=1)
+    )
+    explore_steps: int = field(
+        default=2, metadata=_spec("exploring steps per excursion; 0: never explore", low=0)
+    )
+    sigma_levels: float = field(
+        default=0.6,
+        metadata=_spec("deviation of the exploring samples, in angle levels", low=0.3),
+    )
+    trial_steps: int = field(
+        default=8,
+        metadata=_spec("steps a candidate gait is walked (and the walking gait measured)", low=2),
+    )
+    switch_margin: float = field(
+        default=0.05,
+        metadata=_spec("a candidate must be this fraction faster (mm/s) to be kept", low=0.0),
+    )
+    save: bool = field(
+        default=True, metadata=_spec("save a gait switched to in the state directory")
+    )
 
 
 @dataclass(frozen=True)
@@ -883,7 +953,10 @@ class ModelConfig(_Section):
 
 @dataclass(frozen=True)
 class SimConfig(_Section):
-    """The in-process simulator (used only when ``bus.port`` is ``sim://...``)."""
+    """The simulator: the in-process one (``course``, ``seed``, ``wire_time``, ``faults``: used
+    only when ``bus.port`` is ``sim://...``), or the control socket of a separate one
+    (``control_socket``: a ``wormsim --pty --control PATH`` on ``bus.port``'s terminal), through
+    which the ``fault`` command injects, at a time or at a gait step (see ``sim.control``)."""
 
     course: Course = field(
         default_factory=Course, metadata=_spec("the simulated running course (see sim.params)")
@@ -897,6 +970,13 @@ class SimConfig(_Section):
         default=None,
         metadata=_spec(
             "a YAML fault scenario (sim.faults); a relative path is relative to the config file",
+            nonempty=True,
+        ),
+    )
+    control_socket: str | None = field(
+        default=None,
+        metadata=_spec(
+            "the control socket of a wormsim --pty --control PATH on bus.port (fault injection)",
             nonempty=True,
         ),
     )
@@ -915,6 +995,9 @@ class Config(_Section):
     health: HealthConfig = field(default_factory=HealthConfig, metadata=_spec("failure detection"))
     relearn: RelearnConfig = field(
         default_factory=RelearnConfig, metadata=_spec("relearning after a failure")
+    )
+    refine: RefineConfig = field(
+        default_factory=RefineConfig, metadata=_spec("online refinement of a learned gait")
     )
     socket: SocketConfig = field(default_factory=SocketConfig, metadata=_spec("the socket API"))
     logging: LoggingConfig = field(default_factory=LoggingConfig, metadata=_spec("logging"))
@@ -1154,6 +1237,13 @@ def _check_config(config: Config) -> None:
     robot, loop, bus = config.robot, config.loop, config.bus
     if bus.is_sim:
         _check_sim(config)
+        if config.sim.control_socket is not None:
+            raise _KeyPathError(
+                ("sim", "control_socket"),
+                f"is for a separate simulator (wormsim --pty --control PATH on bus.port's "
+                f"terminal); with bus.port {bus.port} faults go to the in-process simulator: "
+                "leave it null",
+            )
     if loop.period_s is not None and not (bus.is_sim and not config.sim.wire_time):
         wire_s = cycle_wire_time_s(config)
         if loop.period_s < wire_s:

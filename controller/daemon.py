@@ -15,8 +15,10 @@ only one and its config is sound:
 
 SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
 ``safety.on_shutdown`` (hold: torque stays on and the gripping segments keep gripping; relax:
-torque off), the socket is removed, exit 0. A dead serial port ends the daemon with exit 1 (and
-systemd restarts it).
+torque off), the socket is removed, exit 0. A port that cannot be opened at start ends the
+daemon with exit 1. A port lost later (the adapter unplugged) does not: the runtime holds, reopens
+it every ``bus.reconnect_interval_s`` and reports it (status, STATUS=), and only after
+``bus.lost_exit_s`` (if > 0) does the daemon give up with exit 1, for systemd to restart it.
 """
 
 from __future__ import annotations
@@ -125,19 +127,22 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
     )
     await server.start()
     transport = None
+    bus: Bus | None = None
     made_robot = False
     try:
         sim_robot = None
         port = config.bus.port
         if config.bus.is_sim:
             sim_robot, made_robot = build_sim_robot(config)
-        transport = SerialTransport.open(
-            port,
-            SerialOptions(
-                baud=config.bus.baud, rs485=config.bus.rs485, low_latency=config.bus.low_latency
-            ),
+        options = SerialOptions(
+            baud=config.bus.baud, rs485=config.bus.rs485, low_latency=config.bus.low_latency
         )
-        bus = Bus(transport, config.bus.bus_config())
+        transport = SerialTransport.open(port, options)
+        bus = Bus(
+            transport,
+            config.bus.bus_config(),
+            reopen=lambda: SerialTransport.open(port, options),  # after a loss, in a thread
+        )
         runtime = Runtime(
             RuntimeSettings.from_config(config),
             bus,
@@ -161,7 +166,7 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
                 segments=config.robot.segments,
             )
         ready.cancel()
-        await loop_task  # until request_shutdown; a dead port raises out of it
+        await loop_task  # until request_shutdown; a port lost for bus.lost_exit_s raises
         notifier.stopping()
         await runtime.shutdown()
         return 0
@@ -169,7 +174,9 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
         for signum in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(signum)
         await server.close()
-        if transport is not None:
+        if bus is not None:
+            bus.close()  # the port it has now (reopened ones replace the first)
+        elif transport is not None:
             transport.close()
         if made_robot:
             from sim.protocol_sim import parse_url, unregister  # noqa: PLC0415

@@ -26,6 +26,11 @@ gripping, not a fault: the currents are judged against what the press explains):
 ``step_evidence`` such steps (consecutive for the segment) fail it. A segment with a failed servo
 is failed. Failures latch until ``clear``; a suspect segment is ok again after ``window_cycles``
 clean cycles.
+
+A lost bus (the port itself failed, see :class:`controller.errors.BusLostError`) is no evidence
+about any servo: the reads of a cycle count only once ``end_cycle`` judges them, so the runtime
+drops those of a cycle the loss cut short (``discard_cycle``), feeds nothing while the bus is
+down, and drops the interrupted step's press evidence when it is back (``bus_restored``).
 """
 
 from __future__ import annotations
@@ -127,6 +132,7 @@ class HealthMonitor:
         }
         self._segment = [_SegmentEvidence() for _ in servo_map.ids]
         self.failures: dict[int, Failure] = {}
+        self._reads: list[tuple[int, str, int]] = []  # this cycle's, judged in end_cycle
         self.cycle = 0
         self.step = 0
         self.now_s = 0.0
@@ -158,7 +164,28 @@ class HealthMonitor:
     # ------------------------------------------------------------------------- evidence
 
     def observe_read(self, servo_id: int, outcome: str, flags: int = 0) -> None:
-        """One read of one servo this cycle: OK, MISS (timeout) or CORRUPT (the line)."""
+        """One read of one servo this cycle: OK, MISS (timeout) or CORRUPT (the line).
+
+        It counts when :meth:`end_cycle` judges the cycle (unless :meth:`discard_cycle` first).
+        """
+        self._reads.append((servo_id, outcome, flags))
+
+    def discard_cycle(self) -> None:
+        """Forget the reads of a cycle that will not be judged (the bus was lost part way)."""
+        self._reads.clear()
+
+    def bus_restored(self) -> None:
+        """The bus is back after a loss: forget this cycle's reads and the press evidence of the
+        step the loss interrupted (the robot starts a fresh step when it walks on)."""
+        self._reads.clear()
+        for ev in self._servo.values():
+            ev.load_ma.clear()
+        for seg_ev in self._segment:
+            seg_ev.expected_load_ma.clear()
+            seg_ev.settled_load_ma.clear()
+            seg_ev.settled = 0
+
+    def _apply_read(self, servo_id: int, outcome: str, flags: int) -> None:
         evidence = self._servo[servo_id]
         if outcome == CORRUPT:
             return
@@ -176,6 +203,9 @@ class HealthMonitor:
         now_s: float,
     ) -> list[Failure]:
         """Judge after a cycle's reads; returns the failures found this cycle."""
+        reads, self._reads = self._reads, []
+        for servo_id, outcome, flags in reads:
+            self._apply_read(servo_id, outcome, flags)
         self.cycle += 1
         self.now_s = now_s
         s = self.settings

@@ -98,9 +98,12 @@ class Refiner:
         tables: Mapping[str, AnyArray],
         settings: RefineSettings,
         seed: int = 0,
+        references: Sequence[Gait] = (),
     ) -> None:
         """``tables``: the factored learner's ``mean`` (S, k) and ``value`` (S,) for ``working``.
-        Raises ``ValueError`` when ``gait`` is not on the learner's levels."""
+        ``references``: known gaits (e.g. the reference gaits over the working segments), each
+        tried once as a candidate before the tables' own. Raises ``ValueError`` when ``gait``
+        is not on the learner's levels."""
         self.settings = settings
         self.mdp = GaitMDP(params, working, dense=False)  # indexing only: it computes nothing
         mdp = self.mdp
@@ -140,6 +143,7 @@ class Refiner:
         self._trial_left = 0  # in-cycle steps the trial still has to walk
         self.edges: dict[tuple[int, int], collections.deque[tuple[float, float]]] = {}
         self.rejected: set[tuple[int, ...]] = set()
+        self._references = [mdp.gait_states(reference) for reference in references]
         self.steps_measured = 0
         self.updates = 0
         self.excursions = 0
@@ -247,24 +251,36 @@ class Refiner:
         )
         self.updates += 1
 
+    def _is_new(self, cycle: Sequence[int]) -> bool:
+        key = _canonical(cycle)
+        return len(cycle) >= 2 and key != _canonical(self.cycle) and key not in self.rejected
+
     def _propose(self) -> None:
-        """After an excursion: try the tables' greedy cycle from here if it is new."""
+        """After an excursion: try the tables' greedy cycle from here if it is new, else the
+        next known gait not tried yet."""
         self.mode = "walk"
         if self.state is None:
             return
-        mean = self.tables["mean"]
-        levels = np.clip(np.rint(mean), 0, self.mdp.n_levels - 1).astype(np.int64)
+        levels = np.clip(np.rint(self.tables["mean"]), 0, self.mdp.n_levels - 1).astype(np.int64)
         greedy = levels @ (self.mdp.n_levels ** np.arange(self.mdp.k, dtype=np.int64))
         _path, cycle = follow(greedy, 1, start=self.state)
-        key = _canonical(cycle)
-        if len(cycle) < 2 or key == _canonical(self.cycle) or key in self.rejected:
-            return
-        path, _ = follow(greedy, self.mdp.n_states + 1, start=self.state)
-        entry = next(i for i, state in enumerate(path) if state in cycle)
-        joined = cycle.index(path[entry])  # the approach ends on the cycle, then one lap of it
-        lap = cycle[joined + 1 :] + cycle[: joined + 1]
-        self._trial = cycle
-        self._trial_path = collections.deque(path[1 : entry + 1] + lap)
+        if self._is_new(cycle):
+            path, _ = follow(greedy, self.mdp.n_states + 1, start=self.state)
+            entry = next(i for i, state in enumerate(path) if state in cycle)
+            approach, joined = path[1 : entry + 1], path[entry]
+        else:
+            reference = next((r for r in self._references if self._is_new(r)), None)
+            if reference is None:
+                return
+            self._references.remove(reference)
+            cycle = reference
+            here = self.mdp.levels_array([self.state])[0]
+            nearest = int(np.argmin(np.abs(self.mdp.levels_array(cycle) - here).sum(axis=1)))
+            joined = cycle[nearest]
+            approach = [] if joined == self.state else [joined]
+        at = cycle.index(joined)  # the approach ends on the cycle, then whole laps of it
+        self._trial = list(cycle)
+        self._trial_path = collections.deque(approach + cycle[at + 1 :] + cycle[: at + 1])
         laps = -(-self.settings.trial_steps // len(cycle))
         self._trial_left = laps * len(cycle)
         self.mode = "trial"

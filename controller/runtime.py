@@ -13,6 +13,12 @@ States: ``idle`` (torque on, holding the angles it has), ``walking`` (a gait), `
 every servo), ``immobile`` (fewer than three working segments), ``relearning`` (reserved for the
 fault-tolerance work: walking is paused while a new gait is learned).
 
+A lost bus (:class:`~controller.errors.BusLostError`: the port itself failed, not a servo) is no
+state of its own: the periods go on without bus traffic (the servos hold their last goals with
+torque on), walking pauses to ``holding``, the port is reopened every ``bus.reconnect_interval_s``
+in a worker thread, and once servos answer on it they are taken over as at start; ``status``
+reports it under ``bus`` and in ``reason``. The watchdog is still pinged: the loop is healthy.
+
 Commands (the socket API; see ``controller.wormctl`` for their arguments) are served between
 cycles; none of them waits on the bus except ``estop``, which sends torque off at once (it waits
 only for the transaction on the line to finish, a few milliseconds).
@@ -31,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import structlog
 
 from controller import protocol as proto
@@ -38,12 +45,13 @@ from controller.bus import Bus, ReadPlan
 from controller.config import (
     Config,
     HealthConfig,
+    RefineConfig,
     RelearnConfig,
     control_period_s,
     cycle_wire_time_s,
     health_read_fields,
 )
-from controller.errors import ConfigError
+from controller.errors import BusLostError, ConfigError
 from controller.gait import Phase, StepExecutor, StepSettings, builtin_gaits
 from controller.health import CORRUPT, MISS, OK, Failure, HealthMonitor
 from controller.learn import (
@@ -51,6 +59,7 @@ from controller.learn import (
     DEFAULT_STEPS,
     DEFAULT_TRIALS,
     LearnJob,
+    WarmStart,
     gait_name,
     load_stored_gaits,
     relearn_budget,
@@ -58,10 +67,11 @@ from controller.learn import (
 )
 from controller.odometry import Odometer
 from controller.paths import default_state_dir
+from controller.refine import Refiner, RefineSettings
 from controller.sdnotify import Notifier
 from controller.segments import ServoMap, make_segments
 from controller.server import CommandError
-from sim.gaits import Gait
+from sim.gaits import Gait, regressive_wave, two_motion_gait
 from sim.kinematics import contact_angle_deg
 from sim.params import RobotParams
 
@@ -142,6 +152,32 @@ class LoopStats:
         }
 
 
+@dataclass
+class StepFault:
+    """A simulated fault held until the daemon begins gait step ``at_step`` (``fault`` command),
+    then where it took effect: the cycle that step began in and the simulator's time."""
+
+    at_step: int
+    fault: Any  # a sim.faults.Fault (the simulator only: sim is imported where it is used)
+    state: str = (
+        "pending"  # pending, forwarding (to a separate simulator), injected, failed, cleared
+    )
+    cycle: int | None = None
+    sim_at_s: float | None = None
+    error: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "at_step": self.at_step,
+            "fault": self.fault.to_dict(),
+            "describe": self.fault.describe(),
+            "state": self.state,
+            "cycle": self.cycle,
+            "sim_at_s": self.sim_at_s,
+            "error": self.error,
+        }
+
+
 @dataclass(frozen=True)
 class RuntimeSettings:
     """What the runtime needs from the config, in one flat record: build it with ``from_config``
@@ -167,8 +203,12 @@ class RuntimeSettings:
     telemetry_hz: float
     lockstep: bool  # time is cycles x period, shared with a lockstep simulator
     state_dir: Path
+    sim_control_socket: Path | None  # a separate simulator's (sim.control_socket), for faults
     health: HealthConfig
     relearn: RelearnConfig
+    refine: RefineConfig
+    reconnect_interval_s: float  # while the bus is lost, the port is reopened this often
+    lost_exit_s: float  # > 0: lost this long, the loop ends with BusLostError (exit status 1)
 
     @staticmethod
     def model_params(config: Config) -> RobotParams:
@@ -217,9 +257,15 @@ class RuntimeSettings:
             failed_segment_mode=config.safety.failed_segment,
             health=config.health,
             relearn=config.relearn,
+            refine=config.refine,
             telemetry_hz=config.socket.telemetry_hz,
             lockstep=config.loop.clock == "lockstep",
             state_dir=Path(config.state_dir) if config.state_dir else default_state_dir(),
+            reconnect_interval_s=config.bus.reconnect_interval_s,
+            lost_exit_s=config.bus.lost_exit_s,
+            sim_control_socket=Path(config.sim.control_socket)
+            if config.sim.control_socket
+            else None,
         )
 
 
@@ -279,6 +325,12 @@ class Runtime:
                 f"config key gait.default: unknown gait {settings.default_gait!r} "
                 f"(gaits: {', '.join(sorted(self.gaits))})"
             )
+        self.refiner: Refiner | None = None
+        self.refine_error: str | None = None
+        self.refinements: list[dict[str, Any]] = []
+        self._refine_task: asyncio.Task[None] | None = None
+        self._save_task: asyncio.Task[None] | None = None
+        self._step_mark: tuple[float, float] | None = None  # (time, odometry) at a step's start
         self.learn_job: LearnJob | None = None
         self._learn_task: asyncio.Task[LearnJob] | None = None
         self.health = HealthMonitor(
@@ -315,14 +367,38 @@ class Runtime:
         self._last_ping_s = -math.inf
         self._virtual_s = 0.0
         self.ready = asyncio.Event()
+        # the bus lost (its port failed): hold, retry, report (see _while_bus_lost)
+        self.bus_lost_since_s: float | None = None  # runtime clock (now_s); None: the bus is up
+        self.bus_lost_error: str | None = None  # what the port said when it was lost
+        self.bus_losses = 0
+        self.bus_reconnects = 0  # successful ones: the port reopened and the servos taken over
+        self.bus_reconnect_attempts = 0  # during the current loss
+        self._reconnect_error: str | None = None  # why the last attempt failed
+        self._next_reconnect_s = 0.0
+        self._reopening: asyncio.Task[None] | None = None
+        self._estop_pending = False  # an estop while lost: torque off once the bus is back
+        self.step_faults: list[StepFault] = []  # faults at a gait step, pending and past
+        self._step_faults_due: list[StepFault] = []  # to forward before the next goal packet
+        self._sim_control: Any = None  # a sim.control.SimControlClient, made when first needed
 
     # ------------------------------------------------------------------------- lifecycle
 
     async def start(self) -> None:
         """Torque on, read every servo whole, and hold the angles the robot has."""
+        await self._take_over(proto.TorqueMode.ON)
+        self._started_s = self.now_s()
+
+    async def _take_over(self, torque: proto.TorqueMode) -> None:
+        """What start does, and a reconnection again: ``torque`` on the working segments' servos
+        (the failed ones' stay passive), read every servo whole, goals = the angles read."""
         ids = self.servo_map.all_ids
-        await self.bus.write_register(ids, "torque_enable", int(proto.TorqueMode.ON))
-        self.torque_on = True
+        driven = [sid for k in self.working for sid in self.servo_map.ids[k]]
+        passive = [sid for sid in ids if sid not in driven]
+        if driven:
+            await self.bus.write_register(driven, "torque_enable", int(torque))
+        if passive:
+            await self.bus.write_register(passive, "torque_enable", int(self._failed_mode()))
+        self.torque_on = torque is proto.TorqueMode.ON
         result = await self.bus.cycle(self.full_plan)
         for sid, values in result.readings.items():
             self._reading_of[sid].update(values, int(result.status.get(sid, 0)))
@@ -336,7 +412,12 @@ class Runtime:
         self.goal_angles = [
             REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments
         ]
-        self._started_s = self.now_s()
+
+    def _failed_mode(self) -> proto.TorqueMode:
+        """What a failed segment's servos are left in (``safety.failed_segment``)."""
+        if self.settings.failed_segment_mode == "brake":
+            return proto.TorqueMode.BRAKE
+        return proto.TorqueMode.OFF
 
     def request_shutdown(self) -> None:
         self._stopping.set()
@@ -368,7 +449,7 @@ class Runtime:
             cpu0 = time.thread_time()
             if lockstep:
                 self._virtual_s += period
-            await self._cycle(self.now_s())
+            await self._period(self.now_s())
             ended = loop.time()
             stats = self.stats
             stats.cycles += 1
@@ -418,12 +499,18 @@ class Runtime:
                 cycle_p99_ms=loop_stats["cycle_p99_ms"],
                 overruns=loop_stats["overruns"],
                 timeouts=self.bus.counters.timeouts,
+                bus_lost_s=None
+                if self.bus_lost_since_s is None
+                else round(self.now_s() - self.bus_lost_since_s, 1),
             )
             if notifier is not None:
-                notifier.status(
+                text = (
                     f"{self.state.value}, {self.odometer.distance_mm:.0f} mm, "
                     f"cycle p99 {loop_stats['cycle_p99_ms']:.1f} ms"
                 )
+                if self.bus_lost_since_s is not None:
+                    text = f"{self._bus_lost_text(self.now_s())}; {text}"
+                notifier.status(text)
             self._last_summary_s = now_s
             self._summary_cycles = 0
 
@@ -473,6 +560,8 @@ class Runtime:
         commanded = self.goal_angles if self.torque_on else None
         self._pending_failures += health.end_cycle(self.segments, commanded, pressing, now_s)
         self._advance(now_s, angles, grips)
+        if self._step_faults_due:  # a step began that faults wait for: they go in before its goals
+            await self._forward_step_faults()
         if self._pending_failures:
             failures, self._pending_failures = self._pending_failures, []
             await self._react(failures)
@@ -498,13 +587,21 @@ class Runtime:
                     self.step_end_cycles.append(self.health.cycle)
                     if self.steps_left is not None:
                         self.steps_left -= 1
+                    self._step_measured(now_s)
                 if self._stop_after_step or (self.steps_left is not None and self.steps_left <= 0):
                     self._enter_holding()
                     return
-                targets = self.gait.steps[self.step_index % len(self.gait.steps)]
+                refiner = self.refiner
+                if refiner is not None and refiner.gait is self.gait:
+                    targets = refiner.next_step()
+                else:
+                    targets = self.gait.steps[self.step_index % len(self.gait.steps)]
                 self.step_index = (self.step_index + 1) % len(self.gait.steps)
+                self._step_mark = (now_s, self.odometer.distance_mm)
                 executor.start(targets, now_s, angles, grips)
                 self._walk_steps_started += 1
+                if self.step_faults:
+                    self._step_began()
             self.goal_angles = executor.update(now_s, angles, grips)
         elif self._relaxing:
             executor.update(now_s, angles, grips)
@@ -538,6 +635,7 @@ class Runtime:
                 f"peristalsis needs {MIN_WORKING_SEGMENTS}. Failed: {failed}"
             )
             self._cancel_learning()
+            self._stop_refining()
             log.error("immobile", reason=self.reason)
             if self.notifier is not None:
                 self.notifier.status(f"immobile: {self.reason}")
@@ -551,6 +649,8 @@ class Runtime:
     async def _relearn(self) -> None:
         """Walk on over the working segments: a stored gait at once, else learn one."""
         name = gait_name(self.working)
+        warm = self._warm_start()
+        self._stop_refining()
         self._cancel_learning()
         if name in self.gaits:
             self._resume(name, "stored")
@@ -562,7 +662,7 @@ class Runtime:
         self.state = State.RELEARNING
         self._light_hold()
         self.reason = f"learning a gait over segments {', '.join(map(str, self.working))}"
-        trials, steps = relearn_budget(len(self.working))
+        trials, steps = relearn_budget(len(self.working), warm is not None)
         trials = self.settings.relearn.trials or trials
         steps = self.settings.relearn.steps or steps
         working = self.working
@@ -577,9 +677,27 @@ class Runtime:
                 self.reason = job.message
 
         self._start_learning(
-            LearnJob(working, trials, steps, self.settings.relearn.budget_s), True, finished
+            LearnJob(working, trials, steps, self.settings.relearn.budget_s, warm), True, finished
         )
-        log.warning("relearning", working=list(working), trials=trials, steps=steps)
+        log.warning(
+            "relearning",
+            working=list(working),
+            trials=trials,
+            steps=steps,
+            warm_start=None if warm is None else warm.gait_name,
+        )
+
+    def _warm_start(self) -> WarmStart | None:
+        """What a relearning run starts from: the gait walked before this failure, and its
+        policy file when it was learned (None: relearn.warm_start is off, or no gait yet)."""
+        if not self.settings.relearn.warm_start or self.gait is None or self.gait_name is None:
+            return None
+        mask = self.gait_name.removeprefix("refined-").removeprefix("learned-")
+        policy = None
+        if mask != self.gait_name and mask.isdigit():  # a learned (or refined) gait: its tables
+            path = self.settings.state_dir / f"learned-{mask}.npz"
+            policy = str(path) if path.is_file() else None  # a stat, not worth a thread
+        return WarmStart(self.gait_name, self.gait.steps, policy)
 
     def _start_learning(
         self, job: LearnJob, keep_best: bool, then: Callable[[LearnJob], None] | None = None
@@ -626,6 +744,107 @@ class Runtime:
         }
         self.resumes.append(record)
         log.warning("resumed", **record)
+        self._start_refining()
+
+    # ------------------------------------------------------------------------- refinement
+
+    def _start_refining(self) -> None:
+        """Keep learning the resumed gait from measured steps (``controller.refine``). The
+        tables are read from the gait's file in a thread; the gait is walked meanwhile."""
+        self._stop_refining()
+        gait, working = self.gait, self.working
+        if not self.settings.refine.enabled or gait is None:
+            return
+        path = self.settings.state_dir / f"{gait_name(working)}.npz"
+
+        async def attach() -> None:
+            try:
+                refiner = await asyncio.to_thread(self._make_refiner, path, gait, working)
+            except Exception as exc:  # no tables for this gait: it is walked as it is
+                self.refine_error = f"{path.name}: {exc}"
+                log.info("refine_unavailable", gait=gait.name, error=self.refine_error)
+                return
+            if self.gait is gait and self.working == working:
+                self.refiner = refiner
+                self.refine_error = None
+                log.info("refining", gait=gait.name, working=list(working))
+
+        self._refine_task = asyncio.create_task(attach(), name="refine-load")
+
+    def _make_refiner(self, path: Path, gait: Gait, working: tuple[int, ...]) -> Refiner:
+        from learning.store import load  # noqa: PLC0415 - numpy-heavy, loaded when needed
+
+        stored = load(path)
+        if stored.algorithm != "actor-critic-factored" or "value" not in stored.arrays:
+            raise ValueError("the file holds a gait without a factored learner's tables")
+        if stored.working != working:
+            raise ValueError(f"learned for segments {list(stored.working)}")
+        config = self.settings.refine
+        refiner = Refiner(
+            self.settings.params,
+            working,
+            gait,
+            stored.arrays,
+            RefineSettings(
+                explore_every_steps=config.explore_every_steps,
+                explore_steps=config.explore_steps,
+                sigma_levels=config.sigma_levels,
+                trial_steps=config.trial_steps,
+                switch_margin=config.switch_margin,
+            ),
+            seed=len(self.resumes),
+            references=(two_motion_gait(len(working)), regressive_wave(len(working))),
+        )
+        refiner.config = stored.config
+        return refiner
+
+    def _stop_refining(self) -> None:
+        if self._refine_task is not None and not self._refine_task.done():
+            self._refine_task.cancel()
+        self._refine_task = None
+        self.refiner = None
+
+    def _step_measured(self, now_s: float) -> None:
+        """A step ended: the refiner learns from what the odometer measured over it."""
+        refiner, mark = self.refiner, self._step_mark
+        if refiner is None or mark is None or refiner.gait is not self.gait:
+            return
+        switch = refiner.measured(self.odometer.distance_mm - mark[1], now_s - mark[0])
+        if switch is None:
+            return
+        self.gait = refiner.gait
+        self.gait_name = refiner.gait.name
+        self.gaits[refiner.gait.name] = refiner.gait
+        self.step_index = 0
+        record = switch | {"at_s": round(now_s, 3), "cycle": self.health.cycle}
+        self.refinements.append(record)
+        log.warning("gait_refined", **{k: v for k, v in record.items() if k != "steps_deg"})
+        if self.settings.refine.save:
+            self._save_task = asyncio.create_task(self._save_refined(refiner), name="refine-save")
+
+    async def _save_refined(self, refiner: Refiner) -> None:
+        """Save the refined tables, walking the gait switched to, as the working set's gait."""
+        from learning.store import save_result  # noqa: PLC0415
+        from learning.training import TrainConfig, TrainResult  # noqa: PLC0415
+
+        arrays = refiner.arrays()
+        cycle = list(refiner.cycle)
+        path = self.settings.state_dir / f"{gait_name(refiner.mdp.working)}.npz"
+        result = TrainResult(
+            config=refiner.config or TrainConfig(algorithm="actor-critic-factored"),
+            arrays=arrays,
+            trial_rewards=np.zeros(0),
+            greedy_cycle=cycle,
+            greedy_path=cycle,
+            wall_s=0.0,
+            table_bytes=int(sum(a.nbytes for a in arrays.values())),
+            extra={"refined": refiner.switches[-1]},
+        )
+        try:
+            await asyncio.to_thread(save_result, path, refiner.mdp, result)
+            log.info("refined_gait_saved", file=str(path))
+        except OSError as exc:
+            log.error("refined_gait_not_saved", file=str(path), error=str(exc))
 
     def _light_hold(self) -> None:
         """Hold with a light grip while waiting: a press at stall current for minutes would
@@ -646,13 +865,25 @@ class Runtime:
 
     async def shutdown(self) -> None:
         """The safe stop at SIGTERM: hold by gripping (torque stays on) or relax, per config."""
+        self._stop_refining()
+        if self._save_task is not None and not self._save_task.done():
+            with contextlib.suppress(Exception):  # a refined gait being saved is finished
+                await asyncio.wait_for(self._save_task, 10.0)
         if self._learn_task is not None and not self._learn_task.done():
             self._learn_task.cancel()  # the worker is killed; nothing half-written is kept
             with contextlib.suppress(asyncio.CancelledError):
                 await self._learn_task
-        if self.settings.on_shutdown == "relax" or self.state is State.ESTOP:
-            await self._torque_off()
+        await self._stop_reopening()
+        if self.bus_lost_since_s is not None:
+            log.warning("shutdown_while_bus_lost", hint="the servos keep their last goals")
+        elif self.settings.on_shutdown == "relax" or self.state is State.ESTOP:
+            try:
+                await self._torque_off()
+            except BusLostError as exc:
+                log.error("shutdown_without_bus", error=str(exc))
         # "hold": the servos keep their last goals with torque on; the robot stays gripping.
+        if self._sim_control is not None:
+            await self._sim_control.close()
         log.info("shutdown", mode=self.settings.on_shutdown, state=self.state.value)
 
     async def _torque_off(self) -> None:
@@ -672,6 +903,197 @@ class Runtime:
         )
         self.torque_on = True
 
+    # ------------------------------------------------------------------------- the bus lost
+
+    #: Commands that need the servos: refused while the bus is lost (estop is remembered).
+    BUS_COMMANDS = ("walk", "relax", "estop", "health")
+
+    @property
+    def bus_lost(self) -> bool:
+        """True from a failure of the bus's port until the servos are taken over again."""
+        return self.bus_lost_since_s is not None
+
+    async def _period(self, now_s: float) -> None:
+        """One period's work: a control cycle while the bus is up; while it is lost, the
+        reconnection (nothing is sent: the servos hold their last goals with torque on)."""
+        if self.bus_lost_since_s is not None:
+            await self._while_bus_lost(now_s)
+            return
+        try:
+            await self._cycle(now_s)
+        except BusLostError as exc:
+            self._lose_bus(exc, now_s)
+
+    def _lose_bus(self, exc: BusLostError, now_s: float) -> None:
+        """The port failed: hold (walking pauses), report once, reopen it every interval."""
+        self.health.discard_cycle()  # the reads the loss cut short say nothing of the servos
+        self.bus_lost_since_s = now_s
+        self.bus_lost_error = self.bus.lost_error or str(exc)
+        self.bus_losses += 1
+        self.bus_reconnect_attempts = 0
+        self._reconnect_error = None
+        self._next_reconnect_s = now_s + self.settings.reconnect_interval_s
+        state = self.state
+        self._pause_for_bus()
+        log.error(
+            "bus_lost",
+            port=self.bus.transport.name,
+            error=self.bus_lost_error,
+            state=state.value,
+            reconnect_interval_s=self.settings.reconnect_interval_s,
+            lost_exit_s=self.settings.lost_exit_s,
+        )
+        if self.notifier is not None:
+            self.notifier.status(f"{self._bus_lost_text(now_s)}; {self.state.value}")
+
+    def _pause_for_bus(self) -> None:
+        """Walking waits for the bus: the robot holds (the user walks again once it is back)."""
+        if self.state is State.WALKING:  # also a gait that relearning resumed meanwhile
+            self._enter_holding()
+        self._relaxing = False
+        self._stop_after_step = False
+
+    async def _while_bus_lost(self, now_s: float) -> None:
+        """A period without the bus: reopen the port every interval, in a worker thread so that
+        the loop keeps its period; once it opens, take the servos over as at start."""
+        self._pause_for_bus()
+        since = self.bus_lost_since_s
+        assert since is not None
+        reopening = self._reopening
+        if reopening is not None and reopening.done():
+            self._reopening = None
+            error = None if reopening.cancelled() else reopening.exception()
+            if error is None and not reopening.cancelled():
+                if await self._take_over_again(now_s, since):
+                    return
+            elif isinstance(error, BusLostError):
+                self._reconnect_error = str(error)
+                log.debug(
+                    "bus_reopen_failed", error=str(error), attempt=self.bus_reconnect_attempts
+                )
+            elif error is not None:
+                raise error  # not the port: a bug, which must not pass for a lost bus
+        lost_for_s = now_s - since
+        exit_s = self.settings.lost_exit_s
+        if exit_s > 0 and lost_for_s >= exit_s:
+            await self._stop_reopening()
+            log.error("bus_lost_giving_up", lost_s=round(lost_for_s, 3), lost_exit_s=exit_s)
+            raise BusLostError(
+                f"the bus on {self.bus.transport.name} has been lost for {lost_for_s:.1f} s "
+                f"(bus.lost_exit_s is {exit_s:g} s): {self.bus_lost_error}; "
+                f"{self.bus_reconnect_attempts} attempts to reconnect failed, the last: "
+                f"{self._reconnect_error}. Check the adapter, its cable and the servo power; "
+                "systemd restarts wormd"
+            )
+        if self._reopening is None and now_s >= self._next_reconnect_s:
+            self.bus_reconnect_attempts += 1
+            self._next_reconnect_s = now_s + self.settings.reconnect_interval_s
+            if self.bus.lost:
+                self._reopening = asyncio.create_task(self.bus.reopen(), name="bus-reopen")
+            else:  # the port is open, but no servo answered on it last time: ask again
+                await self._take_over_again(now_s, since)
+
+    async def _stop_reopening(self) -> None:
+        """Cancel a reopening in flight (a port it opens after all is closed, see Bus.reopen)."""
+        reopening, self._reopening = self._reopening, None
+        if reopening is not None and not reopening.done():
+            reopening.cancel()
+            with contextlib.suppress(asyncio.CancelledError, BusLostError):
+                await reopening
+
+    async def _take_over_again(self, now_s: float, since_s: float) -> bool:
+        """The port is open again: if servos answer on it, torque (on, unless an estop came
+        meanwhile), read every servo whole, goals = the angles read. False if no servo answers
+        or the port failed again at once: the bus is still lost."""
+        estop = self._estop_pending or not self.torque_on
+        previous = self.goal_angles
+        try:
+            if not await self._a_servo_answers():
+                self._reconnect_error = (
+                    f"{self.bus.transport.name} is open again but no servo answers on it (servo "
+                    "power off? another device on that port?)"
+                )
+                log.debug("bus_reopened_but_silent", attempt=self.bus_reconnect_attempts)
+                return False
+            await self._take_over(proto.TorqueMode.OFF if estop else proto.TorqueMode.ON)
+        except BusLostError as exc:
+            self._reconnect_error = str(exc)
+            log.warning("bus_take_over_failed", error=str(exc), attempt=self.bus_reconnect_attempts)
+            return False
+        self._estop_pending = False
+        self.health.bus_restored()
+        self._keep_pressing(previous)
+        # a failure judged in the cycle the loss cut short, before it was reacted to
+        self._pending_failures += [
+            f for k, f in sorted(self.health.failures.items()) if k in self.working
+        ]
+        self.bus_lost_since_s = None
+        self.bus_lost_error = None
+        self.bus_reconnects += 1
+        lost_for_s = now_s - since_s
+        log.warning(
+            "bus_restored",
+            port=self.bus.transport.name,
+            lost_s=round(lost_for_s, 3),
+            attempts=self.bus_reconnect_attempts,
+            reconnects=self.bus_reconnects,
+            state=self.state.value,
+            torque="off" if estop else "on",
+        )
+        if self.notifier is not None:
+            self.notifier.status(f"bus restored after {lost_for_s:.1f} s; {self.state.value}")
+        return True
+
+    async def _a_servo_answers(self) -> bool:
+        """One servo of each segment, working ones first, asked once until one answers: a port
+        that opens is the bus again only if servos answer on it (before any torque is sent to
+        it; silent servos would otherwise all be judged dead in a few cycles)."""
+        order = [*self.working, *(k for k in range(self.n_segments) if k not in self.working)]
+        for k in order:
+            request = self.full_plan.request(self.servo_map.ids[k][0])
+            if (await self.bus.transact(request, 0)).ok:
+                return True
+        return False
+
+    def _keep_pressing(self, previous: list[float] | None) -> None:
+        """After a take-over the goals are the angles read; a segment still gripping keeps a
+        light press (up to HOLD_PRESS_DEG beyond its angle, never beyond its goal before the
+        loss): a goal at the angle read would take the press off the wall, and the grip."""
+        if previous is None or self.goal_angles is None or not self.torque_on:
+            return
+        for k in self.working:
+            segment = self.segments[k]
+            if segment.gripping and not math.isnan(segment.angle_deg):
+                press = min(previous[k], segment.angle_deg + HOLD_PRESS_DEG)
+                self.goal_angles[k] = max(self.goal_angles[k], press)
+
+    def _bus_lost_text(self, now_s: float) -> str:
+        since = self.bus_lost_since_s
+        lost_for_s = 0.0 if since is None else now_s - since
+        error = self.bus_lost_error or self.bus.lost_error  # or the loop has yet to see it
+        return (
+            f"bus lost for {lost_for_s:.0f} s ({error}): the servos hold their "
+            f"last goals; reopening {self.bus.transport.name} every "
+            f"{self.settings.reconnect_interval_s:g} s"
+        )
+
+    def _bus_refusal(self, cmd: str) -> CommandError:
+        """The refusal of a command that needs the servos while the bus is lost; an estop is
+        kept, and carried out (torque off) as soon as the bus is back."""
+        lost = self._bus_lost_text(self.now_s())
+        if cmd == "estop":
+            self._estop_pending = True
+            if self.state is not State.IMMOBILE:
+                self.state = State.ESTOP
+            self.executor.done = True
+            log.warning("estop_while_bus_lost", servos=len(self.servo_map.all_ids))
+            return CommandError(
+                "refused",
+                f"{lost}. Torque off cannot reach the servos now; it is sent the moment the bus "
+                "is back (state estop). Cut the servo power if the robot must go limp at once",
+            )
+        return CommandError("refused", f"{lost}. {cmd} waits until the bus is back")
+
     # ------------------------------------------------------------------------- commands
 
     COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault", "health")
@@ -680,7 +1102,12 @@ class Runtime:
         handler = getattr(self, f"_cmd_{cmd}", None)
         if handler is None:
             raise CommandError("unknown_command", f"unknown command {cmd!r}")
-        result: Any = await handler(args)
+        if self.bus_lost_since_s is not None and cmd in self.BUS_COMMANDS:
+            raise self._bus_refusal(cmd)
+        try:
+            result: Any = await handler(args)
+        except BusLostError as exc:  # the port failed under the command; the loop reacts next
+            raise self._bus_refusal(cmd) from exc
         return result
 
     @staticmethod
@@ -840,12 +1267,21 @@ class Runtime:
         return job.as_dict()
 
     async def _cmd_fault(self, args: dict[str, Any]) -> dict[str, Any]:
-        """Inject or clear a simulated fault (the simulator only; see ``sim.faults``)."""
-        if self.sim_robot is None:
+        """Inject or clear a simulated fault (the simulator only; see ``sim.faults``).
+
+        Into the in-process simulator (``bus.port: sim://...``), or through the control socket
+        of a separate one (``sim.control_socket``: ``wormsim --pty --control PATH``). With
+        ``at_step`` the fault waits until the loop begins that gait step (``status`` ``gait.step``
+        counts them; 0 is the first step walked): see :meth:`_step_began`. With ``duration_s``
+        the simulator clears it that long after it took effect, on its own clock.
+        """
+        if self.sim_robot is None and self.settings.sim_control_socket is None:
             raise CommandError(
-                "not_sim", "fault injection works only on the simulated robot (bus.port sim://)"
+                "not_sim",
+                "fault injection works only on the simulated robot (bus.port sim://, or "
+                "sim.control_socket for a wormsim --pty --control)",
             )
-        from sim.faults import PARAMETER_OF, Fault, FaultKind  # noqa: PLC0415 - sim only
+        from sim.faults import PARAMETER_OF, Fault, FaultKind, check_targets  # noqa: PLC0415
 
         parameters = sorted({name for name in PARAMETER_OF.values() if name is not None})
         allowed: dict[str, tuple[type, ...]] = {
@@ -854,16 +1290,24 @@ class Runtime:
             "segment": (int,),
             "kind": (str,),
             "duration_s": (int, float),
+            "at_step": (int,),
         }
         allowed |= dict.fromkeys(parameters, (int, float))
         self._check_args(args, allowed)
         action = args.get("action")
         servo, segment = args.get("servo"), args.get("segment")
         if action == "clear":
-            try:
-                count = self.sim_robot.clear(servo_id=servo, segment=segment)
-            except ValueError as exc:
-                raise CommandError("bad_args", str(exc)) from None
+            if self.sim_robot is not None:
+                try:
+                    count = self.sim_robot.clear(servo_id=servo, segment=segment)
+                except ValueError as exc:
+                    raise CommandError("bad_args", str(exc)) from None
+            else:
+                targets = {
+                    k: v for k, v in (("servo", servo), ("segment", segment)) if v is not None
+                }
+                count = int((await self._sim_request("clear", **targets))["cleared"])
+            count += self._drop_step_faults(servo, segment)
             log.info("faults_cleared", servo=servo, segment=segment, count=count)
             return {"cleared": count}
         if action != "inject":
@@ -882,27 +1326,121 @@ class Runtime:
                 "bad_args",
                 f"a {kind.value} fault takes {wanted or 'no parameter'}, got {', '.join(given)}",
             )
+        duration = args.get("duration_s")
         try:
             fault = Fault(
                 kind=kind,
                 servo=servo,
                 segment=segment,
                 value=None if wanted is None else args.get(wanted),
+                duration_s=duration,
             )
-            self.sim_robot.inject(fault)
-        except ValueError as exc:
-            raise CommandError("bad_args", str(exc)) from None
-        duration = args.get("duration_s")
-        if duration is not None:
-            if not duration > 0:
-                raise CommandError("bad_args", f"duration_s must be > 0, got {duration}")
-            robot = self.sim_robot
-            asyncio.get_running_loop().call_later(
-                float(duration),
-                lambda: robot.clear(servo_id=fault.servo, segment=fault.segment),
-            )
+            check_targets([fault], self.n_segments, self.servo_map.all_ids, path="fault")
+        except (ValueError, ConfigError) as exc:
+            raise CommandError("bad_args", str(exc).removeprefix("fault[0].")) from None
+        at_step = args.get("at_step")
+        if at_step is not None:
+            if at_step < 0:
+                raise CommandError("bad_args", f"at_step must be >= 0, got {at_step}")
+            # the step the loop begins next: steps_done, unless that one is under way
+            under_way = self.state is State.WALKING and self._walk_steps_started > 0
+            next_step = self.steps_done + (1 if under_way else 0)
+            if at_step < next_step:
+                raise CommandError(
+                    "bad_args",
+                    f"at_step {at_step} has begun already (the next step is {next_step})",
+                )
+            self.step_faults.append(StepFault(at_step, fault))
+            log.warning("fault_pending", fault=fault.describe(), at_step=at_step)
+            return {"pending": fault.describe(), "at_step": at_step, "duration_s": duration}
+        if self.sim_robot is not None:
+            try:
+                self.sim_robot.inject(fault)
+            except ValueError as exc:
+                raise CommandError("bad_args", str(exc)) from None
+        else:
+            await self._sim_request("inject", fault=fault.to_dict())
         log.warning("fault_injected", fault=fault.describe(), duration_s=duration)
         return {"injected": fault.describe(), "duration_s": duration}
+
+    async def _sim_request(self, cmd: str, **fields: Any) -> dict[str, Any]:
+        """One request to the separate simulator's control socket; its errors as CommandErrors."""
+        from sim.control import (  # noqa: PLC0415 - the simulator only
+            SimControlClient,
+            SimControlError,
+            SimControlRefusedError,
+        )
+
+        if self._sim_control is None:
+            assert self.settings.sim_control_socket is not None
+            self._sim_control = SimControlClient(self.settings.sim_control_socket)
+        try:
+            result: dict[str, Any] = await self._sim_control.request(cmd, **fields)
+        except SimControlRefusedError as exc:
+            raise CommandError("bad_args", f"the simulator refused: {exc.message}") from None
+        except SimControlError as exc:
+            raise CommandError("sim_unreachable", str(exc)) from None
+        return result
+
+    def _step_began(self) -> None:
+        """Gait step ``steps_done`` begins (in ``_advance``): the faults waiting for it take
+        effect now. The in-process simulator gets them at once; for a separate one they are
+        forwarded before this cycle ends (``_forward_step_faults``), so before the step's first
+        goal packet, which in lockstep is also before the simulator's clock moves on."""
+        for pending in self.step_faults:
+            if pending.state != "pending" or pending.at_step > self.steps_done:
+                continue
+            pending.cycle = self.health.cycle
+            if self.sim_robot is None:
+                pending.state = "forwarding"
+                self._step_faults_due.append(pending)
+                continue
+            try:
+                pending.sim_at_s = float(self.sim_robot.inject(pending.fault))
+                pending.state = "injected"
+            except ValueError as exc:
+                pending.state, pending.error = "failed", str(exc)
+            log.warning("step_fault", step=self.steps_done, **pending.as_dict())
+
+    async def _forward_step_faults(self) -> None:
+        """Send the faults of the step that began to the separate simulator, waiting for each
+        acknowledgement; one that cannot be sent is reported (status, log), never fatal."""
+        due, self._step_faults_due = self._step_faults_due, []
+        for pending in due:
+            if pending.state != "forwarding":  # cleared while an earlier one was on its way
+                continue
+            try:
+                result = await self._sim_request("inject", fault=pending.fault.to_dict())
+            except CommandError as exc:
+                pending.state, pending.error = "failed", exc.message
+                log.error("step_fault_not_forwarded", **pending.as_dict())
+                continue
+            pending.state = "injected"
+            at_s = result.get("at_s")
+            pending.sim_at_s = float(at_s) if isinstance(at_s, int | float) else None
+            log.warning("step_fault", step=pending.at_step, **pending.as_dict())
+
+    def _drop_step_faults(self, servo: int | None, segment: int | None) -> int:
+        """Drop the waiting step faults that a clear of ``servo`` or ``segment`` (or of
+        everything, with neither) covers, as the simulator's clear does; returns how many."""
+        ids = self.servo_map.ids
+        home = next((k for k, members in enumerate(ids) if servo in members), None)
+        members = ids[segment] if segment is not None and 0 <= segment < len(ids) else ()
+        count = 0
+        for pending in self.step_faults:
+            if pending.state not in ("pending", "forwarding"):
+                continue
+            fault = pending.fault
+            if servo is not None:
+                hit = fault.servo == servo or (home is not None and fault.segment == home)
+            elif segment is not None:
+                hit = fault.segment == segment or fault.servo in members
+            else:
+                hit = True
+            if hit:
+                pending.state = "cleared"
+                count += 1
+        return count
 
     # ------------------------------------------------------------------------- reports
 
@@ -927,13 +1465,13 @@ class Runtime:
                     "servos": [s.as_dict() for s in seg.servos],
                 }
             )
-        counters = self.bus.counters.as_dict()
+        counters = self.bus.counters.as_dict() | self._bus_link()
         sim = None
         if self.sim_robot is not None:
             sim = {"true_position_mm": round(self.sim_robot.true_position_mm, 2)}
         return {
             "state": self.state.value,
-            "reason": self.reason,
+            "reason": self._reason_with_bus(),
             "segments": segments,
             "working_segments": list(self.working),
             "gait": None
@@ -949,6 +1487,10 @@ class Runtime:
             "failures": self.failure_log,
             "step_end_cycles": list(self.step_end_cycles),
             "resumes": self.resumes,
+            "refinement": None if self.refiner is None else self.refiner.as_dict(),
+            "refinements": self.refinements,
+            "refine_unavailable": self.refine_error,
+            "step_faults": [f.as_dict() for f in self.step_faults],
             "gait_files_ignored": self.state_errors,
             "odometry_mm": round(self.odometer.distance_mm, 2),
             "speed_mm_per_s": self.speed_mm_per_s(),
@@ -956,6 +1498,31 @@ class Runtime:
             "loop": self.stats.as_dict() | {"wire_time_ms": round(1000 * self.wire_time_s, 3)},
             "bus": counters,
         }
+
+    def _bus_link(self) -> dict[str, Any]:
+        """The line's state for ``status``: lost or not, since when (seconds since start, the
+        clock of telemetry's ``t_s``), why, and the reconnections."""
+        since = self.bus_lost_since_s
+        lost = since is not None
+        return {
+            "port": self.bus.transport.name,
+            "lost": lost,
+            "lost_since_s": None if since is None else round(since - self._started_s, 3),
+            "lost_for_s": None if since is None else round(self.now_s() - since, 3),
+            "lost_error": self.bus_lost_error,
+            "reconnect_attempts": self.bus_reconnect_attempts if lost else 0,
+            "reconnect_error": self._reconnect_error if lost else None,
+            "reconnect_interval_s": self.settings.reconnect_interval_s,
+            "losses": self.bus_losses,
+            "reconnects": self.bus_reconnects,
+        }
+
+    def _reason_with_bus(self) -> str | None:
+        """The state's reason, led by the lost bus while it is lost."""
+        if self.bus_lost_since_s is None:
+            return self.reason
+        lost = self._bus_lost_text(self.now_s())
+        return f"{lost}; {self.reason}" if self.reason else lost
 
     def telemetry(self) -> dict[str, Any]:
         event: dict[str, Any] = {
@@ -972,6 +1539,7 @@ class Runtime:
             "gripping": [s.gripping for s in self.segments],
             "cycle_p99_ms": self.stats.cycle_p99_ms(),
             "overruns": self.stats.overruns,
+            "bus_lost": self.bus_lost,
         }
         if self.sim_robot is not None:
             event["true_position_mm"] = round(self.sim_robot.true_position_mm, 2)

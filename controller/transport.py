@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import termios
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -219,7 +220,7 @@ class SerialTransport:
             reset = getattr(self._port, "reset_input_buffer", None)
             if reset is not None:
                 reset()
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:  # tcflush: termios.error
             raise TransportError(f"flush of {self.name} failed: {exc}") from exc
         return dropped
 

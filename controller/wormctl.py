@@ -24,9 +24,11 @@ accept exactly these argument names; an argument in brackets is sent only when g
     wormctl gaits                         {"cmd": "gaits", "args": {}}
     wormctl learn [--budget-s S]          {"cmd": "learn", "args": {["budget_s": number>0]}}
     wormctl watch [--hz X] [--count N]    {"cmd": "watch", "args": {["hz": number>0]}}
-    wormctl fault inject TARGET KIND [--segment] [--duration-s S] [--param NAME=VALUE ...]
+    wormctl fault inject TARGET KIND [--segment] [--duration-s S] [--at-step N]
+                         [--param NAME=VALUE ...]
         {"cmd": "fault", "args": {"action": "inject", "servo": int | "segment": int,
-                                  "kind": str, ["duration_s": number>0], [NAME: number ...]}}
+                                  "kind": str, ["duration_s": number>0], ["at_step": int>=0],
+                                  [NAME: number ...]}}
     wormctl fault clear [TARGET] [--segment]
         {"cmd": "fault", "args": {"action": "clear", ["servo": int | "segment": int]}}
     wormctl health clear [SEGMENT]        {"cmd": "health", "args": {"action": "clear",
@@ -35,8 +37,12 @@ accept exactly these argument names; an argument in brackets is sent only when g
 ``fault``: TARGET is a servo ID, or a segment index with ``--segment``; for the whole-line kinds
 (``line_corrupt``, ``line_drop``) TARGET is the word ``line`` and neither ``servo`` nor
 ``segment`` is sent. ``--param`` passes a kind's parameter under its own name, as in the
-simulator's scenario files (``--param factor=0.5`` for ``weak``). ``fault clear`` without a
-target clears every fault. Fault injection exists only on the simulator (``not_sim`` otherwise).
+simulator's scenario files (``--param factor=0.5`` for ``weak``). ``--duration-s``: the simulator
+clears the fault that long after it took effect, on its clock; ``--at-step N``: the fault waits
+until the daemon begins gait step N (as ``status`` counts steps; 0 is the first). ``fault clear``
+without a target clears every fault. Fault injection exists only on the simulator: the in-process
+one, or a ``wormsim --pty --control PATH`` named by ``sim.control_socket`` (``not_sim``
+otherwise; ``sim_unreachable`` when that socket does not answer).
 
 ``watch`` is answered by the server itself (see :mod:`controller.server`): after its reply every
 telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at any time (exit
@@ -329,6 +335,36 @@ _STATUS_KEYS: Final = frozenset(
 )
 
 
+#: The bus's link fields: shown on their own line while it is lost, not among the counters.
+_BUS_LINK_KEYS: Final = frozenset(
+    {
+        "port",
+        "lost",
+        "lost_since_s",
+        "lost_for_s",
+        "lost_error",
+        "reconnect_attempts",
+        "reconnect_error",
+        "reconnect_interval_s",
+        "losses",
+    }
+)
+
+
+def _bus_lost_line(bus: Any) -> str | None:
+    """``BUS LOST ...`` while the daemon has lost its port, else None."""
+    if _get(bus, "lost") is not True:
+        return None
+    text = (
+        f"BUS LOST: {_cell(_get(bus, 'port'))} for {_cell(_get(bus, 'lost_for_s'))} s "
+        f"({_cell(_get(bus, 'lost_error'))}); the servos hold their last goals, walking waits; "
+        f"reopening every {_cell(_get(bus, 'reconnect_interval_s'))} s, "
+        f"{_cell(_get(bus, 'reconnect_attempts'))} attempts so far"
+    )
+    last = _get(bus, "reconnect_error")
+    return f"{text} (last: {_cell(last)})" if last else text
+
+
 def format_status(status: Any) -> str:
     """The status result for people: segments, servos, then state, motion, loop and bus.
 
@@ -373,6 +409,9 @@ def format_status(status: Any) -> str:
     reason = _get(status, "reason")
     if reason:
         lines.append(f"  because: {_cell(reason)}")
+    lost_line = _bus_lost_line(_get(status, "bus"))
+    if lost_line:
+        lines.append(lost_line)
     for failure in _dicts(_get(status, "failures")):
         servos = failure.get("servos")
         servo_text = ",".join(_cell(v) for v in servos) if isinstance(servos, list) else "-"
@@ -427,6 +466,9 @@ def format_status(status: Any) -> str:
     if bus is not None:
         known = [(key, key, 0) for key in ("tx_bytes", "rx_bytes", "timeouts")]
         known += [(key, key, 0) for key in ("checksum_errors", "retries")]
+        if isinstance(bus, dict) and "reconnects" in bus:
+            known.append(("reconnects", "reconnects", 0))
+            bus = {k: v for k, v in bus.items() if k not in _BUS_LINK_KEYS}
         lines.append(f"bus: {_pairs(bus, known)}")
     if isinstance(status, dict):
         lines += [f"{k}: {_cell(v)}" for k, v in status.items() if k not in _STATUS_KEYS]
@@ -461,6 +503,8 @@ def format_event(event: dict[str, Any]) -> str:
             parts.append(f"t {_cell(event[key], 2)} s")
             break
     parts.append(_cell(event.get("state")))
+    if event.get("bus_lost") is True:
+        parts.append("BUS LOST")
     gait = event.get("gait")
     step = _get(gait, "step") if isinstance(gait, dict) else event.get("step")
     if isinstance(gait, dict) and gait.get("name") is not None:
@@ -495,6 +539,17 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not 0 < value < math.inf:
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
     return value
 
 
@@ -576,6 +631,12 @@ def build_parser() -> OneLineParser:
     inject.add_argument("--segment", action="store_true", help="TARGET is a segment index")
     inject.add_argument("--duration-s", type=positive_float, metavar="S", help="then it clears")
     inject.add_argument(
+        "--at-step",
+        type=non_negative_int,
+        metavar="N",
+        help="when the daemon begins gait step N (status counts steps; 0 is the first)",
+    )
+    inject.add_argument(
         "--param",
         type=fault_param,
         action="append",
@@ -630,6 +691,8 @@ def build_request(ns: argparse.Namespace) -> tuple[str, dict[str, Any]]:
             args["kind"] = ns.kind
             if ns.duration_s is not None:
                 args["duration_s"] = ns.duration_s
+            if ns.at_step is not None:
+                args["at_step"] = ns.at_step
             for name, value in ns.param:
                 args[name] = value
     return command, args

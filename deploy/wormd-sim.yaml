@@ -27,6 +27,8 @@ bus:
   plausibility_check: true      # treat impossible register values as a corrupted reply
   rs485: false                  # kernel RS485 mode (TIOCSRS485) for adapters that need it
   low_latency: true             # ASYNC_LOW_LATENCY on the tty
+  reconnect_interval_s: 1.0     # port lost (adapter unplugged, EIO): hold and reopen this often
+  lost_exit_s: 0.0              # lost this long: exit 1 for systemd to restart wormd; 0: retry for ever
 
 loop:
   period_s: null                # control period; null: a cycle's wire time x (1 + period_margin)
@@ -68,6 +70,16 @@ relearn:
   budget_s: 60.0                # longest a relearning run may take
   trials: null                  # trials of a run; null: by the number of working segments
   steps: null                   # steps per trial; null: likewise
+  warm_start: true              # start from the policy or gait walked before the failure
+
+refine:
+  enabled: true                 # keep learning a learned gait from measured steps while walking
+  explore_every_steps: 12       # gait steps between two exploring excursions
+  explore_steps: 2              # exploring steps per excursion; 0: never explore
+  sigma_levels: 0.6             # deviation of the exploring samples, in angle levels
+  trial_steps: 8                # steps a candidate gait is walked to measure it
+  switch_margin: 0.05           # a candidate must be this much faster (mm/s) to be kept
+  save: true                    # save a gait switched to in the state directory
 
 socket:
   path: null                    # the API's Unix socket; null: the daemon's default
@@ -98,5 +110,6 @@ sim:
   seed: 0                       # seed of every random fault effect
   wire_time: true               # replies take their real wire time at bus.baud
   faults: null                  # a YAML fault scenario (sim.faults), relative to this file
+  control_socket: null          # with a wormsim --pty --control PATH on bus.port: that PATH
 
 state_dir: null                 # learned gaits and other state; null: the daemon's default

@@ -63,6 +63,11 @@ bus:
   echo: false                   # true for a one-wire adapter that hears its own transmission
   retries: 2
   timeout_margin_s: 0.005
+  # A lost port (adapter unplugged, EIO): the servos hold their last goals, wormd reports it and
+  # reopens the port every second. It retries for ever: a restarted wormd could not open the
+  # port either, and five failed starts in two minutes stop the unit (StartLimitBurst).
+  reconnect_interval_s: 1.0
+  lost_exit_s: 0                # > 0: exit status 1 after that long lost (systemd restarts)
 
 loop:
   period_s: null                # computed from the line's wire time (x 1.1, at least 10 ms)

@@ -3,13 +3,16 @@
     wormsim scenario FILE... [--out DIR]         (the simulated-fault harness: sim.scenario)
     wormsim --pty [--segments N] [--faults FILE] [--wire-time] [--baud B] [--seed S] [--echo]
                   [--lockstep PERIOD_S] [--wall-width-mm W] [--friction MU]
-                  [--narrowing X0:X1:W ...] [--report FILE]
+                  [--narrowing X0:X1:W ...] [--report FILE] [--control PATH]
 
 ``--lockstep PERIOD_S``: the robot's clock advances by PERIOD_S at each goal packet (the start of
 the host's control cycle) instead of following the wall clock: the clock a daemon in lockstep
 mode (``loop.clock: lockstep``) shares with it, so a run gives the same figures on any machine.
 ``--report FILE``: after each such cycle one JSON line ``{"t_s": ..., "x_mm": ...}`` with the
 robot's true tail position (what the simulated-fault harness measures speeds with).
+``--control PATH``: a Unix socket at PATH through which faults are injected and cleared while
+the simulator runs (JSON lines, see :mod:`sim.control`; the daemon's ``sim.control_socket``):
+how a fault lands exactly at a gait step. It is listening before the tty path is printed.
 
 The first line on stdout is the path of the terminal to open (``/dev/pts/N``), flushed at once;
 nothing else is ever written to stdout. The simulator then answers on that terminal, like servos
@@ -35,6 +38,7 @@ from typing import TextIO
 from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from controller.errors import ConfigError
 from sim.clock import MonotonicClock
+from sim.control import ControlServer
 from sim.faults import check_targets, load_scenario
 from sim.params import Course, RobotParams
 from sim.robot import SimRobot
@@ -90,6 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="a section from X0 to X1 mm of width W mm (repeatable)",
     )
     parser.add_argument("--report", metavar="FILE", help="true position per cycle (lockstep)")
+    parser.add_argument(
+        "--control",
+        metavar="PATH",
+        help="serve a control socket at PATH: inject and clear faults while running (sim.control)",
+    )
     return parser
 
 
@@ -162,9 +171,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             report = open(args.report, "w", encoding="utf-8")  # noqa: SIM115 - lives as long as the server
         except OSError as exc:
             return _error(f"cannot write the report {args.report}: {exc}")
+    control = None
     try:
-        return serve_pty(robot, report)
+        if args.control is not None:
+            try:
+                control = ControlServer(robot, args.control)
+            except ConfigError as exc:
+                return _error(str(exc))
+        return serve_pty(robot, report, control)
     finally:
+        if control is not None:
+            control.close()
         if report is not None:
             report.close()
 
@@ -225,8 +242,14 @@ class _PtyServer:
         self.overrun_bytes += len(data) - written
 
 
-def serve_pty(robot: SimRobot, report: TextIO | None = None) -> int:
-    """Open a pseudo-terminal, print its path, answer on it until SIGTERM/SIGINT; exit 0."""
+def serve_pty(
+    robot: SimRobot, report: TextIO | None = None, control: ControlServer | None = None
+) -> int:
+    """Open a pseudo-terminal, print its path, answer on it until SIGTERM/SIGINT; exit 0.
+
+    ``control``: a control socket served in the same loop, its requests before the terminal's
+    bytes when both are waiting (a daemon waits for a control reply before its next packet).
+    """
     master, slave = os.openpty()
     # Raw on the slave: no echo, no line editing, no CR/LF translation, 8 bit clean. The slave
     # stays open here too, so the master never reads EIO between two clients.
@@ -254,7 +277,12 @@ def serve_pty(robot: SimRobot, report: TextIO | None = None) -> int:
     )
     try:
         while not stopping:
-            readable, _, _ = select.select([master, wake_r], [], [], server.wait_s())
+            control_fds = control.fds() if control is not None else []
+            readable, _, _ = select.select([master, wake_r, *control_fds], [], [], server.wait_s())
+            if control is not None:
+                for fd in readable:
+                    if fd in control_fds:
+                        control.on_readable(fd)
             if wake_r in readable:
                 try:
                     while os.read(wake_r, 512):

@@ -2,7 +2,9 @@
 
 A fault hits one servo (``servo``: its ID), the four servos of one segment (``segment``: its
 index, 0 = tail) or the whole line (the two ``line_*`` kinds). It starts at ``at_s`` seconds of
-simulated time after the robot was created, or at once when ``at_s`` is not given.
+simulated time after the robot was created, or at once when ``at_s`` is not given, and lasts
+``duration_s`` seconds of simulated time from then (the robot clears it itself, on its own clock,
+so a temporary fault ends at the same tick on any machine), or for good when that is not given.
 
 ===============  ==================  ============================================================
 kind             parameter           effect
@@ -27,10 +29,12 @@ A scenario file is YAML::
       - {kind: dead, segment: 2, at_s: 5.0}
       - {kind: noisy_current, servo: 7, sigma_ma: 30}
       - {kind: line_corrupt, probability: 0.01}
+      - {kind: intermittent, servo: 10, fraction: 0.3, at_s: 2.0, duration_s: 5.0}
 
 Anything else (an unknown kind or key, a missing or ill-typed parameter, both ``servo`` and
 ``segment``) is a :class:`~controller.errors.ConfigError` naming the key path, e.g.
-``faults[1].sigma_ma: expected a number >= 0, got 'x'``.
+``faults[1].sigma_ma: expected a number >= 0, got 'x'``; a ``duration_s`` that is not a
+number > 0 is ``faults[3].duration_s: expected a duration in seconds > 0, got 0``.
 """
 
 from __future__ import annotations
@@ -90,7 +94,8 @@ _PARAMETER_RANGES: Mapping[str, tuple[float, float | None]] = {
     "probability": (0.0, 1.0),
 }
 
-_COMMON_KEYS = ("kind", "servo", "segment", "at_s")
+_COMMON_KEYS = ("kind", "servo", "segment", "at_s", "duration_s")
+_LINE_KEYS = ("kind", "at_s", "duration_s")
 
 
 def _expected(name: str) -> str:
@@ -98,10 +103,12 @@ def _expected(name: str) -> str:
     return f"a number >= {low:g}" if high is None else f"a number in {low:g}..{high:g}"
 
 
-def _number_problem(value: object, low: float, high: float | None) -> str | None:
+def _number_problem(
+    value: object, low: float, high: float | None, *, low_open: bool = False
+) -> str | None:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         return "not a finite number"
-    if value < low or (high is not None and value > high):
+    if value < low or (low_open and value == low) or (high is not None and value > high):
         return "out of range"
     return None
 
@@ -112,6 +119,7 @@ def _check_fields(
     segment: object,
     at_s: object,
     parameter: object,
+    duration_s: object = None,
 ) -> tuple[str, str] | None:
     """The first problem as (key or "", message), or None when the fault is well formed."""
     if kind in LINE_KINDS:
@@ -139,6 +147,8 @@ def _check_fields(
             return "segment", f"expected a segment index >= 0, got {_show(segment)}"
     if at_s is not None and _number_problem(at_s, 0.0, None):
         return "at_s", f"expected a time in seconds >= 0, got {_show(at_s)}"
+    if duration_s is not None and _number_problem(duration_s, 0.0, None, low_open=True):
+        return "duration_s", f"expected a duration in seconds > 0, got {_show(duration_s)}"
     name = PARAMETER_OF[kind]
     if name is not None:
         if parameter is None:
@@ -158,7 +168,8 @@ class Fault:
     """One injected fault. Build it directly or with :func:`fault_from_dict`.
 
     ``value`` is the kind's parameter (see :data:`PARAMETER_OF`; None for kinds without one),
-    also readable under its own name (``fault.sigma_ma`` and so on).
+    also readable under its own name (``fault.sigma_ma`` and so on). ``duration_s``: how long it
+    lasts once it has taken effect (None: for good).
     """
 
     kind: FaultKind
@@ -166,6 +177,7 @@ class Fault:
     segment: int | None = None
     at_s: float | None = None
     value: float | None = None
+    duration_s: float | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -175,7 +187,9 @@ class Fault:
                 f"kind: unknown fault kind {self.kind!r}; known: {', '.join(FaultKind)}"
             ) from None
         object.__setattr__(self, "kind", kind)
-        problem = _check_fields(kind, self.servo, self.segment, self.at_s, self.value)
+        problem = _check_fields(
+            kind, self.servo, self.segment, self.at_s, self.value, self.duration_s
+        )
         if problem is not None:
             key, message = problem
             raise ValueError(f"{key}: {message}" if key else message)
@@ -185,6 +199,8 @@ class Fault:
             object.__setattr__(self, "value", float(self.value))
         if self.at_s is not None:
             object.__setattr__(self, "at_s", float(self.at_s))
+        if self.duration_s is not None:
+            object.__setattr__(self, "duration_s", float(self.duration_s))
 
     @property
     def is_line(self) -> bool:
@@ -226,7 +242,7 @@ class Fault:
         return self._param("probability")
 
     def describe(self) -> str:
-        """One line for logs and status: ``dead on segment 2 from 5 s``."""
+        """One line for logs and status: ``dead on segment 2 from 5 s for 3 s``."""
         where = (
             "the line"
             if self.is_line
@@ -237,6 +253,8 @@ class Fault:
             text += f" ({self.parameter}={self.value:g})"
         if self.at_s is not None:
             text += f" from {self.at_s:g} s"
+        if self.duration_s is not None:
+            text += f" for {self.duration_s:g} s"
         return text
 
     def to_dict(self) -> dict[str, Any]:
@@ -250,6 +268,8 @@ class Fault:
             out["at_s"] = self.at_s
         if self.parameter is not None:
             out[self.parameter] = self.value
+        if self.duration_s is not None:
+            out["duration_s"] = self.duration_s
         return out
 
 
@@ -272,7 +292,7 @@ def fault_from_dict(obj: object, path: str = "fault") -> Fault:
             f"{path}.kind: unknown fault kind {_show(raw_kind)}; known: {', '.join(FaultKind)}"
         ) from None
     parameter = PARAMETER_OF[kind]
-    allowed = _COMMON_KEYS if kind not in LINE_KINDS else ("kind", "at_s")
+    allowed = _COMMON_KEYS if kind not in LINE_KINDS else _LINE_KEYS
     allowed = (*allowed, parameter) if parameter is not None else allowed
     for key in obj:
         if key not in allowed:
@@ -282,11 +302,12 @@ def fault_from_dict(obj: object, path: str = "fault") -> Fault:
             )
     servo, segment, at_s = obj.get("servo"), obj.get("segment"), obj.get("at_s")
     value = obj.get(parameter) if parameter is not None else None
-    problem = _check_fields(kind, servo, segment, at_s, value)
+    duration_s = obj.get("duration_s")
+    problem = _check_fields(kind, servo, segment, at_s, value, duration_s)
     if problem is not None:
         key, message = problem
         raise ConfigError(f"{path}.{key}: {message}" if key else f"{path}: {message}")
-    return Fault(kind, servo, segment, at_s, value)
+    return Fault(kind, servo, segment, at_s, value, duration_s)
 
 
 def parse_scenario(document: object) -> list[Fault]:

@@ -142,7 +142,8 @@ class SimRobot:
     after their modelled wire time (``pending_reply_time``) at ``baud``; ``echo`` returns the
     host's own bytes first, like a one-wire adapter. ``seed`` seeds every random fault effect.
     ``calibration`` maps segment angles to the servos of every segment (default: the sim's own,
-    :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation.
+    :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation;
+    a fault with a ``duration_s`` clears itself that long after it took effect, on this clock.
     ``lockstep_s``: the clock is a :class:`ManualClock` that every long packet (the host's goal
     write, which starts each control cycle) advances by that period, so the robot's time is the
     host's cycle count times its period, however fast either side runs: the clock a daemon in
@@ -236,8 +237,11 @@ class SimRobot:
         )
         for servo in self.servos:
             servo.voltage_v = self._supply_v
+        # the fault timeline: (fault, servo indices) waiting for their at_s, sorted by it, and
+        # (fault, servo indices, robot time it clears itself at: inf for good) in effect
         self._pending: list[tuple[Fault, tuple[int, ...]]] = []
-        self._active: list[tuple[Fault, tuple[int, ...]]] = []
+        self._active: list[tuple[Fault, tuple[int, ...], float]] = []
+        self._next_clear_s = math.inf
         self._line_corrupt_p = 0.0
         self._line_drop_p = 0.0
         self._held: list[tuple[float, int, bytes]] = []
@@ -282,6 +286,11 @@ class SimRobot:
     def elapsed_s(self) -> float:
         """Simulated time integrated so far (whole ticks since the robot was made)."""
         return self._ticks * self.tick_s
+
+    @property
+    def clock_s(self) -> float:
+        """The clock's time since the robot was made: what ``Fault.at_s`` counts."""
+        return self._now_elapsed()
 
     @property
     def true_position_mm(self) -> float:
@@ -337,8 +346,12 @@ class SimRobot:
     # ----------------------------------------------------------------------------------------
     # Faults
 
-    def inject(self, fault: Fault) -> None:
-        """Add a fault: now, or when the simulated time reaches ``fault.at_s``."""
+    def inject(self, fault: Fault) -> float:
+        """Add a fault: now, or when the simulated time reaches ``fault.at_s``.
+
+        Returns the robot time (seconds since its creation) at which it takes effect; with a
+        ``duration_s`` it clears itself that long after.
+        """
         with self._lock:
             try:
                 check_targets([fault], self.n_segments, self._by_id.keys(), path="fault")
@@ -350,13 +363,14 @@ class SimRobot:
                 targets = tuple(i for i, s in enumerate(self.servos) if s in wanted)
             elif fault.segment is not None:
                 targets = self._segments[fault.segment]
-            entry = (fault, targets)
-            if fault.at_s is None or fault.at_s <= self._now_elapsed():
-                self._active.append(entry)
+            now = self._now_elapsed()
+            if fault.at_s is None or fault.at_s <= now:
+                self._start_fault(fault, targets, now)
                 self._apply_faults()
-            else:
-                self._pending.append(entry)
-                self._pending.sort(key=lambda e: e[0].at_s or 0.0)
+                return now
+            self._pending.append((fault, targets))
+            self._pending.sort(key=lambda e: e[0].at_s or 0.0)
+            return fault.at_s
 
     def clear(
         self, *, servo_id: int | None = None, segment: int | None = None, line: bool = False
@@ -380,8 +394,10 @@ class SimRobot:
                 members = set(self._segments[segment])
             everything = members is None and not line
 
-            def doomed(entry: tuple[Fault, tuple[int, ...]]) -> bool:
-                fault, targets = entry
+            def doomed(
+                entry: tuple[Fault, tuple[int, ...]] | tuple[Fault, tuple[int, ...], float],
+            ) -> bool:
+                fault, targets = entry[0], entry[1]
                 if everything or (line and fault.is_line):
                     return True
                 return members is not None and not members.isdisjoint(targets)
@@ -389,13 +405,14 @@ class SimRobot:
             before = len(self._active) + len(self._pending)
             self._active = [e for e in self._active if not doomed(e)]
             self._pending = [e for e in self._pending if not doomed(e)]
+            self._next_clear_s = min((e[2] for e in self._active), default=math.inf)
             self._apply_faults()
             return before - len(self._active) - len(self._pending)
 
     def active_faults(self) -> list[Fault]:
         """Faults in effect now."""
         with self._lock:
-            return [f for f, _ in self._active]
+            return [e[0] for e in self._active]
 
     def pending_faults(self) -> list[Fault]:
         """Faults that will start later."""
@@ -405,11 +422,29 @@ class SimRobot:
     def _now_elapsed(self) -> float:
         return self.clock.now() - self._t0
 
-    def _activate_due(self, elapsed_s: float) -> None:
-        if not self._pending or (self._pending[0][0].at_s or 0.0) > elapsed_s + 1e-12:
+    def _start_fault(self, fault: Fault, targets: tuple[int, ...], onset_s: float) -> None:
+        until = math.inf if fault.duration_s is None else onset_s + fault.duration_s
+        self._active.append((fault, targets, until))
+        self._next_clear_s = min(self._next_clear_s, until)
+
+    def _next_fault_event_s(self) -> float:
+        """Robot time of the timeline's next change: a fault starts or clears itself."""
+        start = (self._pending[0][0].at_s or 0.0) if self._pending else math.inf
+        return min(start, self._next_clear_s)
+
+    def _update_faults(self, elapsed_s: float) -> None:
+        """Start the pending faults that are due, clear the timed ones that have run out."""
+        due = elapsed_s + 1e-12
+        if self._next_fault_event_s() > due:
             return
-        while self._pending and (self._pending[0][0].at_s or 0.0) <= elapsed_s + 1e-12:
-            self._active.append(self._pending.pop(0))
+        pending = self._pending
+        while pending and (pending[0][0].at_s or 0.0) <= due:
+            fault, targets = pending.pop(0)
+            # from its nominal onset, whichever tick it was found at: the same on any machine
+            self._start_fault(fault, targets, fault.at_s or 0.0)
+        if self._next_clear_s <= due:
+            self._active = [e for e in self._active if e[2] > due]
+            self._next_clear_s = min((e[2] for e in self._active), default=math.inf)
         self._apply_faults()
 
     def _apply_faults(self) -> None:
@@ -419,7 +454,7 @@ class SimRobot:
             servo.noise_sigma_ma = servo.extra_heat_w = 0.0
             servo.reply_drop_fraction = servo.reply_delay_s = 0.0
         keep_corrupt = keep_drop = 1.0
-        for fault, targets in self._active:
+        for fault, targets, _until in self._active:
             kind = fault.kind
             if kind is FaultKind.LINE_CORRUPT:
                 keep_corrupt *= 1.0 - fault.probability
@@ -457,22 +492,22 @@ class SimRobot:
             self._advance_to(t_s)
 
     def _advance_to(self, t_s: float) -> None:
-        if t_s < self._next_tick_at and not self._pending:
+        if t_s < self._next_tick_at and self._next_fault_event_s() > t_s - self._t0 + 1e-12:
             return
         elapsed = t_s - self._t0
         target = math.floor(elapsed / self.tick_s + 1e-9)
         tick = self.tick_s
         while self._ticks < target:
             stop = target
-            if self._pending:
-                at = self._pending[0][0].at_s or 0.0
-                stop = min(stop, max(self._ticks + 1, math.ceil(at / tick - 1e-9)))
+            event = self._next_fault_event_s()
+            if event < math.inf:  # tick up to the fault timeline's next change, not past it
+                stop = min(stop, max(self._ticks + 1, math.ceil(event / tick - 1e-9)))
             if self._at_rest and stop - self._ticks > 1:
                 self._rest(stop - self._ticks)
             else:
                 self._tick()
-            self._activate_due(self._ticks * tick)
-        self._activate_due(elapsed)
+            self._update_faults(self._ticks * tick)
+        self._update_faults(elapsed)
         self._next_tick_at = self._t0 + (self._ticks + 1) * tick - 1e-9 * tick
 
     def _rest(self, max_ticks: int) -> None:

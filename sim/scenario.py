@@ -21,8 +21,11 @@ A scenario::
     course: {wall_width_mm: 250, friction: 0.5, narrowings: [[600, 900, 230]]}
     duration_s: 20                # of walking, on the shared clock
     gait: two-motion              # optional
-    faults:                       # sim.faults records; at_s on the shared clock, or at_cycle
-      - {kind: dead, segment: 2, at_s: 6.0}
+    faults:                       # sim.faults records, each starting at one of:
+      - {kind: dead, segment: 2, at_s: 6.0}              # a time on the shared clock,
+      - {kind: weak, servo: 9, factor: 0.5, at_cycle: 300}   # a control cycle,
+      - {kind: stuck, servo: 10, at_step: 10}            # or when gait step N begins;
+      - {kind: intermittent, servo: 22, fraction: 0.3, at_s: 2.0, duration_s: 5.0}
     expect:
       detected_segments: [2]      # in this order; [] for none
       detect_cycles_max: 3        # or detect_steps_max
@@ -32,8 +35,28 @@ A scenario::
       false_positives_max: 0
       speed_mm_per_s_min: 50      # over the whole run (a harmless fault)
 
-Faults take effect at a time (``at_s`` or ``at_cycle``), not at a gait step: the simulator cannot
-see steps and an injection through the socket would depend on how fast the harness polls.
+A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``:
+N counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first step), at most one
+of the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from
+its onset, or to the end without it. Time faults go to the simulator in its fault file
+(``--faults``); it starts and clears them itself on its clock. Step faults: the simulator cannot
+see gait steps, and the harness injecting when its ``status`` polls show the step would land a
+step or two late, by how fast the machine is. So the simulator serves a control socket
+(``--control``, :mod:`sim.control`), the daemon is told of it (``sim.control_socket``), and the
+harness gives the daemon the step faults with ``fault`` (``at_step``) before ``walk``: the daemon
+forwards each one in the cycle in which that step begins and waits for the simulator's
+acknowledgement before its next goal packet, which is what moves the lockstep clock, so the
+fault starts at exactly the cycle that step began, on any machine (``status`` ``step_faults``
+records that cycle; it equals an entry of ``step_end_cycles``, the end of the step before).
+
+The result's ``faults`` lists every fault with its resolved onset (``onset_cycle``,
+``onset_s``, ``until_s``; a step fault whose step never came has none, and that fails the run),
+for a step fault also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when
+it went in (a whole number of periods: the goal packets so far, plus one for the torque-on write
+before the first cycle, which moves that clock too). Detection latencies count from the onset of
+the fault on the segment named (``latency_steps``: the steps that ended after it, up to the
+verdict); the segments a fault took effect on are the ones a detection may name without being a
+false positive.
 """
 
 from __future__ import annotations
@@ -52,6 +75,7 @@ from typing import Any
 import yaml
 
 from controller.errors import ConfigError
+from sim.faults import fault_from_dict
 
 SCENARIO_KEYS = {
     "name",
@@ -64,6 +88,7 @@ SCENARIO_KEYS = {
     "expect",
     "relearn",
     "health",
+    "refine",
     "stored_gaits",
 }
 EXPECT_KEYS = {
@@ -75,12 +100,18 @@ EXPECT_KEYS = {
     "immobile",
     "false_positives_max",
     "speed_mm_per_s_min",
+    "speed_end_mm_per_s_min",
+    "refinements_min",
 }
 POLL_S = 0.1
+#: The keys that say when a fault starts (at most one of them).
+ONSET_KEYS = ("at_s", "at_cycle", "at_step")
 #: The speed after walking on is measured from this long after the resume ...
 SETTLE_S = 2.0
 #: ... over this long, on the shared clock.
 AFTER_S = 8.0
+#: The speed at the end of a run (``speed_end_mm_per_s``) is measured over this last stretch.
+END_S = 20.0
 STARTUP_S = 30.0
 
 
@@ -105,8 +136,38 @@ def load_scenario_file(path: Path) -> dict[str, Any]:
     data.setdefault("course", {})
     data.setdefault("duration_s", 20.0)
     data.setdefault("faults", [])
+    if not isinstance(data["faults"], list):
+        raise ConfigError(f"{path}: faults: expected a list of faults, got {data['faults']!r}")
+    for i, fault in enumerate(data["faults"]):
+        _check_fault(path, i, fault)
     data["expect"] = expect
     return data
+
+
+def _check_fault(path: Path, i: int, fault: object) -> None:
+    """A scenario fault is a sim.faults record with at_s, at_cycle or at_step (or none)."""
+    where = f"{path}: faults[{i}]"
+    if not isinstance(fault, dict):
+        raise ConfigError(
+            f"{where}: expected a mapping like {{kind: dead, servo: 3}}, got {fault!r}"
+        )
+    onsets = [key for key in ONSET_KEYS if key in fault]
+    if len(onsets) > 1:
+        raise ConfigError(
+            f"{where}: give one of {', '.join(ONSET_KEYS)}, not {' and '.join(onsets)}"
+        )
+    for key, types, what in (
+        ("at_cycle", (int, float), "a cycle number >= 0"),
+        ("at_step", (int,), "a step number >= 0"),
+    ):
+        value = fault.get(key)
+        if key in fault and (isinstance(value, bool) or not isinstance(value, types) or value < 0):
+            raise ConfigError(f"{where}.{key}: expected {what}, got {value!r}")
+    record = {k: v for k, v in fault.items() if k not in ("at_cycle", "at_step")}
+    try:
+        fault_from_dict(record, f"faults[{i}]")
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def _period_s(segments: int) -> float:
@@ -122,20 +183,26 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
     period = _period_s(segments)
-    faults = []
+    faults = []  # to the simulator: those at a time
+    step_faults = []  # to the daemon, which forwards them at their step (see the docstring)
     for fault in scenario["faults"]:
         record = dict(fault)
+        if "at_step" in record:
+            step_faults.append({"action": "inject", **record})
+            continue
         if "at_cycle" in record:
             record["at_s"] = float(record.pop("at_cycle")) * period
         faults.append(record)
     faults_path = workdir / "faults.yaml"
     faults_path.write_text(yaml.safe_dump({"faults": faults}))
+    control_path = workdir / "sim.sock"
     report_path = workdir / "positions.jsonl"
     course = scenario["course"]
     sim_cmd = [
         sys.executable, "-m", "sim.cli", "--pty", "--lockstep", f"{period:.9f}",
         "--segments", str(segments), "--seed", str(scenario["seed"]),
         "--faults", str(faults_path), "--report", str(report_path),
+        "--control", str(control_path),
         "--wall-width-mm", str(course.get("wall_width_mm", 250.0)),
         "--friction", str(course.get("friction", 0.5)),
     ]  # fmt: skip
@@ -159,6 +226,8 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
             "state_dir": str(state_dir),
             "relearn": scenario.get("relearn", {}),
             "health": scenario.get("health", {}),
+            "refine": scenario.get("refine", {}),
+            "sim": {"control_socket": str(control_path)},
         }
         config_path = workdir / "wormd.yaml"
         config_path.write_text(yaml.safe_dump(config))
@@ -169,6 +238,10 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 stderr=subprocess.STDOUT,
             )
             wait_for_daemon(socket_path, daemon, STARTUP_S)
+            for args in step_faults:
+                reply = request_sync(socket_path, "fault", args)
+                if not reply.get("ok"):
+                    raise RuntimeError(f"step fault {args} refused: {reply.get('error')}")
             walk_args = {"gait": scenario["gait"]} if scenario.get("gait") else {}
             reply = request_sync(socket_path, "walk", walk_args)
             if not reply.get("ok"):
@@ -201,6 +274,11 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
     return summarise(scenario, final, positions, period, daemon_status)
 
 
+def _speed_between(positions: list[dict[str, float]], t0_s: float, t1_s: float) -> float:
+    """The true mean speed (mm/s) from ``t0_s`` to ``t1_s`` on the shared clock."""
+    return (_x_at(positions, t1_s) - _x_at(positions, t0_s)) / max(t1_s - t0_s, 1e-9)
+
+
 def _x_at(positions: list[dict[str, float]], t_s: float) -> float:
     before = [p for p in positions if p["t_s"] <= t_s]
     return before[-1]["x_mm"] if before else (positions[0]["x_mm"] if positions else 0.0)
@@ -214,19 +292,8 @@ def summarise(
     daemon_status: int,
 ) -> dict[str, Any]:
     faults = scenario["faults"]
-    onsets = [
-        float(f["at_cycle"]) * period if "at_cycle" in f else float(f.get("at_s", 0.0))
-        for f in faults
-    ]
-    faulted = {
-        int(f["segment"]) if "segment" in f else (int(f["servo"]) - 1) // 4
-        for f in faults
-        if "segment" in f or "servo" in f
-    }
-    failures = final.get("failures") or []
-    step_ends = final.get("step_end_cycles") or []
-    resumes = final.get("resumes") or []
-    first_onset = min(onsets) if onsets else None
+    onsets = fault_onsets(faults, final, period)
+    resolved = [o for o in onsets if o is not None]
 
     def segment_of(fault: dict[str, Any]) -> int | None:
         if "segment" in fault:
@@ -235,15 +302,31 @@ def summarise(
             return (int(fault["servo"]) - 1) // 4
         return None
 
+    # the segments a fault took effect on (a step fault whose step never came: none)
+    faulted = {
+        k
+        for f, o in zip(faults, onsets, strict=True)
+        if o is not None and (k := segment_of(f)) is not None
+    }
+    failures = final.get("failures") or []
+    step_ends = final.get("step_end_cycles") or []
+    resumes = final.get("resumes") or []
+    first_onset = min(resolved) if resolved else None
+
     detections = []
     for failure in failures:
         at_s = failure["cycle"] * period
         # the onset of the fault put on that segment (else the latest one before the verdict)
         own = [
-            o for f, o in zip(faults, onsets, strict=True) if segment_of(f) == failure["segment"]
+            (o, "at_step" in f)
+            for f, o in zip(faults, onsets, strict=True)
+            if o is not None and segment_of(f) == failure["segment"]
         ]
-        earlier = [o for o in onsets if o <= at_s + 1e-9]
-        onset = min(own) if own else (max(earlier) if earlier else first_onset)
+        earlier = [o for o in resolved if o <= at_s + 1e-9]
+        onset = min(own)[0] if own else (max(earlier) if earlier else first_onset)
+        # a step fault starts as a step begins, in the cycle the step before it ended: that
+        # step is not one the detection took
+        at_boundary = bool(own) and min(own)[1]
         detections.append(
             {
                 "segment": failure["segment"],
@@ -258,7 +341,12 @@ def summarise(
                 # gait steps that ended between the fault's onset and the verdict
                 "latency_steps": None
                 if onset is None
-                else sum(1 for c in step_ends if onset / period <= c <= failure["cycle"]),
+                else sum(
+                    1
+                    for c in step_ends
+                    if (c > round(onset / period) if at_boundary else onset / period <= c)
+                    and c <= failure["cycle"]
+                ),
             }
         )
     learning = final.get("learning") or {}
@@ -300,6 +388,24 @@ def summarise(
         "scenario": scenario["name"],
         "state": final["state"],
         "reason": final.get("reason"),
+        "faults": [
+            {
+                **f,
+                "onset_cycle": None if o is None else round(o / period),
+                "onset_s": o,
+                "until_s": None if o is None or "duration_s" not in f else o + f["duration_s"],
+            }
+            | (
+                {}
+                if "at_step" not in f
+                else {  # as the daemon saw it, and the simulator's clock when it went in
+                    "state": (r or {}).get("state", "not given to the daemon"),
+                    "error": (r or {}).get("error"),
+                    "sim_at_s": (r or {}).get("sim_at_s"),
+                }
+            )
+            for f, o, r in zip(faults, onsets, step_fault_records(faults, final), strict=True)
+        ],
         "working_segments": working,
         "detections": detections,
         "segments_named": [d["segment"] for d in detections],
@@ -314,6 +420,13 @@ def summarise(
         "speed_after_mm_per_s": after_speed,
         "speed_overall_mm_per_s": (_x_at(positions, end_s) - _x_at(positions, 2.0))
         / max(end_s - 2.0, 1e-9),
+        "speed_end_mm_per_s": _speed_between(positions, end_s - END_S, end_s)
+        if end_s - END_S >= (resumes[-1]["at_s"] if resumes else 0.0)
+        else None,
+        "refinements": [
+            {k: v for k, v in r.items() if k != "steps_deg"} for r in final.get("refinements") or []
+        ],
+        "refinement": final.get("refinement"),
         "cycles": final["loop"]["cycles"],
         "period_s": period,
         "daemon_exit_status": daemon_status,
@@ -321,6 +434,39 @@ def summarise(
     result["failed_expectations"] = check(scenario["expect"], result)
     result["passed"] = not result["failed_expectations"]
     return result
+
+
+def step_fault_records(
+    faults: Sequence[dict[str, Any]], final: dict[str, Any]
+) -> list[dict[str, Any] | None]:
+    """For each step fault, the daemon's record of it (``status`` ``step_faults``, in the order
+    the harness gave them); None for a fault at a time."""
+    records = iter(final.get("step_faults") or [])
+    return [next(records, None) if "at_step" in fault else None for fault in faults]
+
+
+def fault_onsets(
+    faults: Sequence[dict[str, Any]], final: dict[str, Any], period: float
+) -> list[float | None]:
+    """Each fault's onset on the shared clock (s); a step fault's is the cycle its step began
+    in, as the daemon recorded it; None for one that never took effect."""
+    onsets: list[float | None] = []
+    for fault, record in zip(faults, step_fault_records(faults, final), strict=True):
+        if "at_step" in fault:
+            if (
+                record is not None
+                and record.get("at_step") == fault["at_step"]
+                and record.get("state") == "injected"
+                and record.get("cycle") is not None
+            ):
+                onsets.append(float(record["cycle"]) * period)
+            else:
+                onsets.append(None)
+        elif "at_cycle" in fault:
+            onsets.append(float(fault["at_cycle"]) * period)
+        else:
+            onsets.append(float(fault.get("at_s", 0.0)))
+    return onsets
 
 
 def optimum_mm_per_step(segments: int, working: Sequence[int]) -> float:
@@ -335,6 +481,11 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
     """The expectations that did not hold, each as a sentence."""
     failed = []
     detections = result["detections"]
+    for i, fault in enumerate(result.get("faults") or []):
+        if fault["onset_s"] is None:
+            failed.append(
+                f"faults[{i}] ({fault['kind']} at step {fault.get('at_step')}) never took effect"
+            )
     if "detected_segments" in expect and result["segments_named"] != list(
         expect["detected_segments"]
     ):
@@ -353,6 +504,18 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
         result["resume_s"] is None or result["resume_s"] > expect["resume_s_max"]
     ):
         failed.append(f"resume_s {result['resume_s']} > {expect['resume_s_max']}")
+    if "refinements_min" in expect and len(result["refinements"]) < expect["refinements_min"]:
+        failed.append(
+            f"{len(result['refinements'])} gait switches by refinement, expected at least "
+            f"{expect['refinements_min']}"
+        )
+    if "speed_end_mm_per_s_min" in expect and (
+        result["speed_end_mm_per_s"] is None
+        or result["speed_end_mm_per_s"] < expect["speed_end_mm_per_s_min"]
+    ):
+        failed.append(
+            f"speed at the end {result['speed_end_mm_per_s']} < {expect['speed_end_mm_per_s_min']}"
+        )
     if "speed_after_mm_per_s_min" in expect and (
         result["speed_after_mm_per_s"] is None
         or result["speed_after_mm_per_s"] < expect["speed_after_mm_per_s_min"]

@@ -661,3 +661,18 @@ def test_garbage_yaml_loads_or_is_a_config_error(tmp_path: Path, text: str) -> N
     outcome = _outcome(lambda: load_config(path))
     if isinstance(outcome, ConfigError):
         assert "\n" not in str(outcome)
+
+
+def test_the_simulators_control_socket_is_for_a_separate_simulator_only() -> None:
+    config = config_from_mapping(
+        {"bus": {"port": "/dev/pts/7"}, "sim": {"control_socket": "/tmp/sim.sock"}}
+    )
+    assert config.sim.control_socket == "/tmp/sim.sock"
+    assert config_from_mapping({}).sim.control_socket is None
+    with pytest.raises(ConfigError) as caught:
+        config_from_mapping({"sim": {"control_socket": "/tmp/sim.sock"}})  # on sim://wormd
+    assert str(caught.value).startswith("config key sim.control_socket: is for a separate")
+    assert "leave it null" in str(caught.value)
+    for bad in ("", 3):
+        with pytest.raises(ConfigError, match=r"config key sim\.control_socket: expected a non-"):
+            config_from_mapping({"bus": {"port": "/dev/pts/7"}, "sim": {"control_socket": bad}})

@@ -425,6 +425,11 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
         before = robot.true_position_mm
         await asyncio.sleep(2.0)
         assert robot.true_position_mm > before + 20.0  # crawling on with five segments
+        # the relearning run started from the gait walked before (warm), and the learned
+        # tables keep learning from the measured steps
+        assert status["learning"]["warm_start"] == "gait two-motion"
+        refinement = (await call(path, "status"))["refinement"]
+        assert refinement is not None and refinement["updates"] >= 3, refinement
     # the next time the same segment fails, the stored gait is used at once
     robot = robot_on()
     async with running(make_config(short_dir, "e2e-relearn2", **QUICK_RELEARN), robot) as (

@@ -8,6 +8,8 @@ the refiner does with evidence, without the bus.
 from __future__ import annotations
 
 import functools
+import itertools
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,7 +19,7 @@ from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.train import train
 from learning.training import TrainConfig
-from sim.gaits import Gait
+from sim.gaits import Gait, regressive_wave, two_motion_gait
 from sim.params import Course, RobotParams
 
 pytestmark = pytest.mark.timeout(120)
@@ -50,7 +52,7 @@ def gait_of(mdp: GaitMDP, cycle) -> Gait:
     return Gait("learned-012", tuple(mdp.describe_state(s) for s in cycle))
 
 
-def walk(refiner: Refiner, truth: GaitMDP, steps: int) -> tuple[float, list[dict]]:
+def walk(refiner: Refiner, truth: GaitMDP, steps: int) -> tuple[float, list[dict[str, Any]]]:
     """Walk ``steps`` steps in ``truth``; (mean mm/s over the walk, the switches)."""
     previous = None
     distance_mm = time_s = 0.0
@@ -81,7 +83,7 @@ def test_a_wrong_model_is_corrected_by_measured_steps():
     assert switches, "the refiner never found a faster gait in the narrower pipe"
     speeds = [start_speed] + [narrow.cycle_speed(s["cycle"])[1] for s in switches]
     # every switch was to a gait that is really faster there (measured, not modelled)
-    assert all(b > a for a, b in zip(speeds, speeds[1:], strict=False)), speeds
+    assert all(b > a for a, b in itertools.pairwise(speeds)), speeds
     assert speeds[-1] > 1.25 * start_speed
     assert refiner.gait.name == "refined-012"
     assert refiner.as_dict()["switches"] == len(switches)
@@ -92,11 +94,19 @@ def test_a_right_model_keeps_its_optimal_gait():
     best = optimum(model, "mm_per_s")
     arrays, _ = model_policy()
     refiner = Refiner(
-        RobotParams(), WORKING, gait_of(model, best.cycle), arrays, RefineSettings(), seed=3
+        RobotParams(),
+        WORKING,
+        gait_of(model, best.cycle),
+        arrays,
+        RefineSettings(),
+        seed=3,
+        references=(two_motion_gait(3), regressive_wave(3)),
     )
     _mean, switches = walk(refiner, model, 800)
     assert switches == []
     assert refiner.excursions > 10  # it did explore; nothing it found was faster
+    assert refiner.trials >= 2  # the two reference gaits were tried (and measured slower)
+    assert refiner.last_trial is not None and not refiner.last_trial["kept"]
     assert refiner.walking_mm_per_s() == pytest.approx(best.mm_per_s, rel=1e-6)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from controller.errors import ConfigError
 from sim import scenario
@@ -61,6 +62,90 @@ def test_noisy_currents_are_no_failure(workdir):
     result = run("noisy-current-middle", workdir)
     assert result["passed"], result["failed_expectations"]
     assert result["detections"] == [] and result["false_positives"] == 0
+
+
+@pytest.mark.timeout(120)
+def test_a_fault_at_a_gait_step_starts_in_the_cycle_that_step_begins(workdir):
+    loaded = scenario.load_scenario_file(SCENARIOS / "stuck-at-step-middle.yaml")
+    # short: the detection is the point here (the walk on after it: bench/faults.py)
+    loaded["duration_s"] = 6.0
+    loaded["relearn"] = {"enabled": False}
+    for key in ("resume_s_max", "speed_after_mm_per_s_min"):
+        loaded["expect"].pop(key)
+    result = scenario.run_scenario(loaded, workdir, workdir / "state")
+    assert result["passed"], result["failed_expectations"]
+    (fault,) = result["faults"]
+    assert fault["at_step"] == 10 and fault["state"] == "injected"
+    period = result["period_s"]
+    assert fault["onset_s"] == pytest.approx(fault["onset_cycle"] * period)
+    # the daemon handed it over between two goal packets, in the cycle step 10 began: the
+    # simulator's lockstep clock read a whole number of periods, one per goal packet since the
+    # start plus one for the torque-on write before the first cycle
+    assert fault["sim_at_s"] / period == pytest.approx(fault["onset_cycle"] + 1, abs=1e-6)
+    (detection,) = result["detections"]
+    assert detection["segment"] == 2 and 0 <= detection["latency_cycles"] <= 3
+    assert detection["step"] == 10 and detection["latency_steps"] == 0
+
+
+def test_step_and_timed_faults_are_summarised_from_their_onsets():
+    period = 0.05
+    loaded = {
+        "name": "x",
+        "segments": 6,
+        "duration_s": 10.0,
+        "expect": {"detected_segments": [2]},
+        "faults": [
+            {"kind": "intermittent", "servo": 22, "fraction": 0.3, "at_s": 1.0, "duration_s": 2},
+            {"kind": "stuck", "servo": 10, "at_step": 4},
+            {"kind": "dead", "segment": 4, "at_step": 90},  # the walk never got there
+        ],
+    }
+    final = {
+        "state": "holding",
+        "loop": {"cycles": 200},
+        "failures": [
+            {"segment": 2, "kind": "stuck", "reason": "r", "cycle": 102, "step": 4},
+        ],
+        "step_end_cycles": [20, 40, 60, 80, 100, 120],
+        "step_faults": [
+            {"at_step": 4, "state": "injected", "cycle": 100, "sim_at_s": 5.05, "error": None},
+            {"at_step": 90, "state": "pending", "cycle": None, "sim_at_s": None, "error": None},
+        ],
+    }
+    positions = [{"t_s": i * period, "x_mm": i * 1.0} for i in range(201)]
+    result = scenario.summarise(loaded, final, positions, period, 0)
+    timed, stepped, never = result["faults"]
+    assert (timed["onset_cycle"], timed["onset_s"], timed["until_s"]) == (20, 1.0, 3.0)
+    assert (stepped["onset_cycle"], stepped["sim_at_s"]) == (100, 5.05)
+    assert never["onset_s"] is None and never["state"] == "pending"
+    (detection,) = result["detections"]
+    # from the step fault on its segment: step 4 began at cycle 100, as step 3 ended
+    assert detection["latency_cycles"] == 2 and detection["latency_steps"] == 0
+    assert result["false_positives"] == 0
+    assert result["speed_before_mm_per_s"] == pytest.approx(20.0)  # up to the first onset
+    assert result["failed_expectations"] == ["faults[2] (dead at step 90) never took effect"]
+
+
+@pytest.mark.parametrize(
+    ("fault", "message"),
+    [
+        ({"kind": "dead", "servo": 3, "at_s": 1, "at_step": 2}, "give one of at_s, at_cycle"),
+        ({"kind": "dead", "servo": 3, "at_step": -1}, "faults[0].at_step: expected a step"),
+        ({"kind": "dead", "servo": 3, "at_step": 2.5}, "faults[0].at_step: expected a step"),
+        ({"kind": "dead", "servo": 3, "at_cycle": "x"}, "faults[0].at_cycle: expected a cycle"),
+        ({"kind": "dead", "servo": 3, "duration_s": 0}, "faults[0].duration_s: expected a dur"),
+        ({"kind": "dead", "servo": 3, "for_s": 5}, "faults[0].for_s: unknown key"),
+        ({"kind": "weak", "servo": 3, "at_step": 2}, "faults[0].factor: missing"),
+        ("dead", "faults[0]: expected a mapping"),
+    ],
+)
+def test_a_bad_scenario_fault_names_its_key(tmp_path, fault, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"faults": [fault]}))
+    with pytest.raises(ConfigError) as caught:
+        scenario.load_scenario_file(path)
+    assert str(caught.value).startswith(f"{path}: ")
+    assert message in str(caught.value)
 
 
 def test_a_bad_scenario_names_its_key(tmp_path):

@@ -81,9 +81,7 @@ def test_follow_cycle_makes_the_tables_walk_the_kept_gait():
 def test_warm_tables_prefer_the_policy_then_the_gait_then_nothing(tmp_path):
     params = RobotParams()
     old = GaitMDP(params, (0, 1, 2, 3), dense=False)
-    result = train(
-        old, TrainConfig(algorithm=FACTORED, trials=64, steps=10, parallel_episodes=64)
-    )
+    result = train(old, TrainConfig(algorithm=FACTORED, trials=64, steps=10, parallel_episodes=64))
     policy = save_result(tmp_path / "learned-0123.npz", old, result)
     gait_file = save_gait(tmp_path / "gait.npz", old, list(two_motion(old).cycle), "g")
     new = GaitMDP(params, (0, 1, 3), dense=False)
@@ -91,9 +89,8 @@ def test_warm_tables_prefer_the_policy_then_the_gait_then_nothing(tmp_path):
 
     tables, source, passed = warm_tables(new, WarmStart("learned-0123", steps, str(policy)))
     assert source == "policy learned-0123" and passed == []
-    np.testing.assert_array_equal(
-        tables["mean"], project_policy(old, result.arrays, new)["mean"]
-    )
+    assert tables is not None
+    np.testing.assert_array_equal(tables["mean"], project_policy(old, result.arrays, new)["mean"])
 
     tables, source, passed = warm_tables(new, WarmStart("g", steps, str(gait_file)))
     assert source == "gait g" and "holds a gait" in passed[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import statistics
 import textwrap
 from pathlib import Path
@@ -81,6 +82,89 @@ def test_dead_segment_from_a_time():
     assert [read(robot, i) for i in (5, 6, 7, 8)] == [b""] * 4
     assert read(robot, 4) != b""
     assert len(robot.active_faults()) == 1
+
+
+def test_a_timed_fault_clears_itself_on_the_robots_clock():
+    robot, clock = make_robot()
+    assert robot.inject(Fault(FaultKind.DEAD, servo=2, duration_s=0.25)) == 0.0  # from now
+    assert robot.inject(Fault(FaultKind.DEAD, segment=1, at_s=1.0, duration_s=0.5)) == 1.0
+    timeline = []
+    for t_s in (0.0, 0.24, 0.25, 0.99, 1.0, 1.49, 1.5, 9.0):
+        clock.set(t_s)
+        timeline.append((t_s, read(robot, 2) == b"", read(robot, 5) == b""))
+    assert timeline == [
+        (0.0, True, False),
+        (0.24, True, False),
+        (0.25, False, False),  # servo 2's quarter of a second is over
+        (0.99, False, False),
+        (1.0, False, True),  # segment 1 from 1 s ...
+        (1.49, False, True),
+        (1.5, False, False),  # ... for half a second
+        (9.0, False, False),
+    ]
+    assert robot.active_faults() == [] and robot.pending_faults() == []
+
+
+def test_a_timed_fault_injected_later_counts_from_then():
+    robot, clock = make_robot()
+    clock.set(3.0)
+    read(robot, 1)
+    assert robot.inject(Fault(FaultKind.DEAD, servo=1, duration_s=2.0)) == 3.0
+    clock.set(4.99)
+    assert read(robot, 1) == b""
+    clock.set(5.0)
+    assert read(robot, 1) != b""
+
+
+def test_a_timed_fault_ends_at_the_same_tick_however_the_clock_is_read():
+    """Servo 5 stuck from 20 ms for 50 ms while its segment opens (its move takes 85 ms): read in
+    fine steps, coarse steps or only at the sampling times, its path is the same."""
+    samples_s = (0.05, 0.065, 0.075, 0.5)  # stuck, still stuck, free again, there
+
+    def path(times_s: list[float], stuck: bool = True) -> list[float]:
+        robot, clock = make_robot()
+        torque_on(robot)
+        if stuck:
+            robot.inject(Fault(FaultKind.STUCK, servo=5, at_s=0.02, duration_s=0.05))
+        goals = zip(robot.servo_ids[1], DEFAULT_CALIBRATION, strict=True)
+        robot.handle(p.goal_positions({sid: c.servo_deg(60.0) for sid, c in goals}))
+        seen = []
+        for t_s in times_s:
+            clock.set(t_s)
+            robot.advance_to(t_s)
+            if any(math.isclose(t_s, x) for x in samples_s):
+                seen.append(robot.servo(5).position_deg)
+        assert robot.active_faults() == []
+        return seen
+
+    fine = path([i / 1000 for i in range(1, 501)])
+    coarse = path(sorted({i / 30 for i in range(1, 16)} | set(samples_s)))
+    jumps = path(list(samples_s))
+    assert len(fine) == len(coarse) == len(jumps) == len(samples_s)
+    assert fine == pytest.approx(coarse, abs=1e-9) and fine == pytest.approx(jumps, abs=1e-9)
+    # and it did act: held back while stuck, then on its way again and there in the end
+    free = path(list(samples_s), stuck=False)
+    assert 0.0 < fine[0] == fine[1] < free[1] - 5.0
+    assert fine[2] > fine[1] + 5.0
+    assert fine[3] == free[3] == pytest.approx(30.0)
+
+
+def test_a_timed_fault_on_a_resting_robot_ends_on_time_in_one_jump():
+    """At rest the robot integrates many ticks at once; a timed fault still ends on its tick."""
+    temperatures = []
+    for step_s, duration_s in ((0.005, 2.0), (30.0, 2.0), (30.0, None)):
+        robot, clock = make_robot()
+        torque_on(robot)
+        robot.inject(
+            Fault(FaultKind.OVERHEATING, servo=3, at_s=1.0, value=2.0, duration_s=duration_s)
+        )
+        for _ in range(round(30.0 / step_s)):
+            clock.advance(step_s)
+            robot.advance_to(clock.now())
+        temperatures.append(robot.servo(3).temperature_c)
+    fine, jump, for_good = temperatures
+    assert jump == pytest.approx(fine, abs=1e-6)
+    assert for_good > fine + 1.0  # two seconds of the extra heat, not thirty
 
 
 def test_stuck_servo_stays_put_and_loads_up_when_commanded_away():
@@ -262,6 +346,35 @@ def test_fault_record_checks_itself():
     with pytest.raises(AttributeError):
         _ = fault.sigma_ma
     assert fault.describe() == "weak on segment 2 (factor=0.5)"
+    timed = Fault(FaultKind.DEAD, servo=3, at_s=2, duration_s=5)
+    assert timed.duration_s == 5.0 and isinstance(timed.duration_s, float)
+    assert timed.describe() == "dead on servo 3 from 2 s for 5 s"
+    for bad in (0, -1.0, math.inf, math.nan, "5", True):
+        with pytest.raises(ValueError, match="duration_s: expected a duration in seconds > 0"):
+            Fault(FaultKind.DEAD, servo=3, duration_s=bad)  # type: ignore[arg-type]
+
+
+def test_duration_s_in_a_scenario_round_trips():
+    faults = parse_scenario(
+        {
+            "faults": [
+                {"kind": "intermittent", "servo": 10, "fraction": 0.3, "at_s": 2, "duration_s": 5},
+                {"kind": "line_drop", "probability": 0.1, "duration_s": 0.5},
+            ]
+        }
+    )
+    assert faults == [
+        Fault(FaultKind.INTERMITTENT, servo=10, at_s=2.0, value=0.3, duration_s=5.0),
+        Fault(FaultKind.LINE_DROP, value=0.1, duration_s=0.5),
+    ]
+    assert faults[0].to_dict() == {
+        "kind": "intermittent",
+        "servo": 10,
+        "at_s": 2.0,
+        "fraction": 0.3,
+        "duration_s": 5.0,
+    }
+    assert [fault_from_dict(f.to_dict()) for f in faults] == faults
 
 
 def test_scenario_example(tmp_path: Path):
@@ -313,6 +426,20 @@ def test_scenario_example(tmp_path: Path):
             "faults[1].servo: unknown key for a 'line_drop' fault",
         ),
         ({"kind": "line_drop"}, "faults[1].probability: missing"),
+        (
+            {"kind": "dead", "servo": 1, "duration_s": 0},
+            "faults[1].duration_s: expected a duration in seconds > 0, got 0",
+        ),
+        (
+            {"kind": "dead", "servo": 1, "duration_s": -2.5},
+            "faults[1].duration_s: expected a duration in seconds > 0, got -2.5",
+        ),
+        (
+            {"kind": "line_drop", "probability": 0.1, "duration_s": "long"},
+            "faults[1].duration_s: expected a duration in seconds > 0, got 'long'",
+        ),
+        ({"kind": "dead", "servo": 1, "duration_s": False}, "faults[1].duration_s: expected"),
+        ({"kind": "dead", "servo": 1, "for_s": 3}, "faults[1].for_s: unknown key"),
         ("dead", "faults[1]: expected a mapping"),
     ],
 )
