@@ -253,7 +253,10 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 polls.append(status)
                 virtual = status["loop"]["cycles"] * period
                 resumes = status.get("resumes") or []
-                end = duration
+                # every time fault comes to pass, however long the learning held the clock
+                end = max(
+                    [duration] + [f["at_s"] + SETTLE_S + AFTER_S for f in faults if "at_s" in f]
+                )
                 if resumes:  # walk on long enough to measure the speed after
                     end = max(end, resumes[-1]["at_s"] + SETTLE_S + AFTER_S)
                 if virtual >= end and status["state"] != "relearning":
