@@ -658,7 +658,9 @@ class LoopConfig(_Section):
         default="real",
         metadata=_spec(
             "real: a cycle every period_s of wall time; lockstep: cycles back to back, time is "
-            "cycles x period_s, shared with a simulator run with wormsim --lockstep (tests)"
+            "cycles x period_s, shared with a simulator run with wormsim --lockstep (tests); "
+            "in lockstep the clock stands after the first cycle until a command other than "
+            "status, gaits or fault"
         ),
     )
 

@@ -366,6 +366,9 @@ class Runtime:
         self._summary_cycles = 0
         self._last_ping_s = -math.inf
         self._virtual_s = 0.0
+        # lockstep: after the first cycle the shared clock stands until a command that moves the
+        # robot (so a run's first walk lands on the same cycle however fast the machine is)
+        self._clock_released = asyncio.Event()
         self.ready = asyncio.Event()
         # the bus lost (its port failed): hold, retry, report (see _while_bus_lost)
         self.bus_lost_since_s: float | None = None  # runtime clock (now_s); None: the bus is up
@@ -421,6 +424,21 @@ class Runtime:
 
     def request_shutdown(self) -> None:
         self._stopping.set()
+        self._clock_released.set()  # a held lockstep clock must not keep the loop from ending
+
+    #: Commands that only read or arrange (a step fault waits for its step): they leave a held
+    #: lockstep clock standing.
+    CLOCK_QUERIES = frozenset({"status", "gaits", "fault"})
+
+    async def _hold_clock(self) -> None:
+        """Lockstep, before the first command that moves the robot: wait, cycling nothing (the
+        simulator's clock moves only with goal packets), pinging a systemd watchdog meanwhile."""
+        while not self._clock_released.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._clock_released.wait(), timeout=1.0)
+            notifier = self.notifier
+            if notifier is not None and notifier.watchdog_interval_s is not None:
+                notifier.watchdog()
 
     async def run(self) -> None:
         """The control loop, until ``request_shutdown``."""
@@ -468,6 +486,9 @@ class Runtime:
             self._after_cycle(ended)
             if not self.ready.is_set():
                 self.ready.set()
+            if lockstep and not self._clock_released.is_set():
+                await self._hold_clock()
+                next_s = loop.time()
 
     def now_s(self) -> float:
         """The runtime's time: the event loop's clock, or in lockstep the cycles times the period
@@ -1104,6 +1125,8 @@ class Runtime:
             raise CommandError("unknown_command", f"unknown command {cmd!r}")
         if self.bus_lost_since_s is not None and cmd in self.BUS_COMMANDS:
             raise self._bus_refusal(cmd)
+        if cmd not in self.CLOCK_QUERIES:
+            self._clock_released.set()
         try:
             result: Any = await handler(args)
         except BusLostError as exc:  # the port failed under the command; the loop reacts next

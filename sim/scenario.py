@@ -6,7 +6,8 @@ Each scenario (YAML, ``scenarios/`` has the shipped ones) runs ``wormsim --pty -
 ``wormd`` as two processes over the pseudo-terminal, with ``loop.clock: lockstep``: the simulator's
 clock advances one control period at each goal packet, and the daemon's time is its cycle count
 times that period, so both agree on the time and a run gives the same cycles on any machine
-(wall time enters only through the learning worker, reported apart). The harness drives the
+(wall time enters only through the learning worker, reported apart; the daemon's clock stands
+after its first cycle until ``walk``, so the walk begins on the same cycle). The harness drives the
 daemon through its socket (``walk``), polls ``status``, and writes one JSON result per scenario
 (``--out``, default the current directory): detection latency in cycles and seconds, the segment
 named, the time from detection to walking again, the true speed before and after (from the

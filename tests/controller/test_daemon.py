@@ -113,6 +113,25 @@ async def test_walk_moves_toward_the_target_and_odometry_agrees(short_dir):
         assert servo["temperature_c"] is not None and servo["voltage_v"] is not None
 
 
+async def test_a_lockstep_clock_stands_until_a_command_moves_the_robot(short_dir):
+    # the harness's runs begin their walk on the same cycle on any machine: until then the
+    # lockstep daemon has run its first cycle only, whatever status, gaits or fault asked
+    config = make_config(short_dir, "e2e-lockstep", loop={"clock": "lockstep"})
+    robot = SimRobot(RobotParams(course=Course(wall_width_mm=250.0)), lockstep_s=0.03)
+    async with running(config, robot) as (path, _task):
+        await asyncio.sleep(0.5)
+        await call(path, "gaits")
+        await call(path, "fault", action="inject", kind="dead", servo=3, at_step=50)
+        assert (await call(path, "status"))["loop"]["cycles"] == 1
+        await call(path, "walk")
+        for _ in range(100):
+            status = await call(path, "status")
+            if status["loop"]["cycles"] > 100:
+                break
+            await asyncio.sleep(0.02)
+        assert status["loop"]["cycles"] > 100 and status["state"] == "walking"
+
+
 async def test_stop_finishes_the_step_and_holds(short_dir):
     robot = robot_on()
     async with running(make_config(short_dir, "e2e-stop"), robot) as (path, _task):
