@@ -856,6 +856,10 @@ class RelearnConfig(_Section):
     )
 
 
+#: The online refinement's exploring deviation never falls below this many angle levels.
+REFINE_SIGMA_MIN_LEVELS = 0.3
+
+
 @dataclass(frozen=True)
 class RefineConfig(_Section):
     """Online refinement of a learned gait from measured steps (``controller.refine``)."""
@@ -871,7 +875,9 @@ class RefineConfig(_Section):
     )
     sigma_levels: float = field(
         default=0.6,
-        metadata=_spec("deviation of the exploring samples, in angle levels", low=0.3),
+        metadata=_spec(
+            "deviation of the exploring samples, in angle levels", low=REFINE_SIGMA_MIN_LEVELS
+        ),
     )
     trial_steps: int = field(
         default=8,

@@ -35,50 +35,31 @@ from __future__ import annotations
 
 import collections
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from learning.actor_critic import ActorCriticSettings, apply_update, td_errors
+from controller.config import REFINE_SIGMA_MIN_LEVELS, RefineConfig
+from controller.learn import DEFAULT_ALPHA, DEFAULT_GAMMA
+from learning.actor_critic import (
+    ACTOR_STEP_RATIO,
+    SIGMA_STEP_RATIO,
+    ActorCriticSettings,
+    apply_update,
+    td_errors,
+)
 from learning.mdp import GaitMDP
 from learning.policy import follow
-from learning.warm import follow_cycle
+from learning.training import DEFAULT_REWARD_SCALE_MM
+from learning.warm import follow_cycle, nearest_gait_steps
 from sim.gaits import Gait
 from sim.params import RobotParams
 
 AnyArray = npt.NDArray[Any]
 
-#: Actor and critic constants of the relearning runs (``controller.learn``), kept for the updates.
-GAMMA = 0.7
-REWARD_SCALE_MM = 10.0
-#: The deviation never falls below this many levels.
-SIGMA_MIN = 0.3
 #: Measurements kept per transition (the latest; the world may change along the way).
 EDGE_MEMORY = 3
-
-
-@dataclass(frozen=True)
-class RefineSettings:
-    """The numbers of the online refinement (the ``refine`` config section)."""
-
-    explore_every_steps: int = 12
-    explore_steps: int = 2
-    sigma_levels: float = 0.6
-    trial_steps: int = 8
-    switch_margin: float = 0.05
-    alpha: float = 0.4
-
-    def __post_init__(self) -> None:
-        if self.explore_every_steps < 1 or self.explore_steps < 0 or self.trial_steps < 2:
-            raise ValueError(
-                "explore_every_steps must be >= 1, explore_steps >= 0, trial_steps >= 2"
-            )
-        if not self.sigma_levels >= SIGMA_MIN:
-            raise ValueError(f"sigma_levels must be >= {SIGMA_MIN}, got {self.sigma_levels}")
-        if not 0.0 < self.alpha <= 1.0 or not self.switch_margin >= 0.0:
-            raise ValueError("alpha must be in (0, 1] and switch_margin >= 0")
 
 
 def _canonical(cycle: Sequence[int]) -> tuple[int, ...]:
@@ -96,7 +77,7 @@ class Refiner:
         working: Sequence[int],
         gait: Gait,
         tables: Mapping[str, AnyArray],
-        settings: RefineSettings,
+        settings: RefineConfig,
         seed: int = 0,
         references: Sequence[Gait] = (),
     ) -> None:
@@ -123,11 +104,11 @@ class Refiner:
         }
         self._set_cycle(self.cycle)
         self.ac = ActorCriticSettings(
-            critic_step=settings.alpha,
-            actor_step=settings.alpha * 0.3,
-            sigma_step=settings.alpha * 0.01,
+            critic_step=DEFAULT_ALPHA,  # the relearning runs' step size
+            actor_step=DEFAULT_ALPHA * ACTOR_STEP_RATIO,
+            sigma_step=DEFAULT_ALPHA * SIGMA_STEP_RATIO,
             sigma_init=settings.sigma_levels,
-            sigma_min=SIGMA_MIN,
+            sigma_min=REFINE_SIGMA_MIN_LEVELS,
             boundary="clip",
         )
         self.rng = np.random.default_rng(seed)
@@ -169,9 +150,7 @@ class Refiner:
             return cycle[0]
         if self.state in cycle:
             return cycle[(cycle.index(self.state) + 1) % len(cycle)]
-        here = self.mdp.levels_array([self.state])[0]
-        levels = self.mdp.levels_array(cycle)
-        nearest = int(np.argmin(np.abs(levels - here).sum(axis=1)))
+        nearest = int(nearest_gait_steps(self.mdp, [self.state], cycle)[0])
         return cycle[(nearest + 1) % len(cycle)]
 
     def next_step(self) -> tuple[float, ...]:
@@ -186,15 +165,13 @@ class Refiner:
         if self.mode == "walk" and self.state is not None and s.explore_steps > 0 and due:
             self.mode, self._explore_left, self._since_explore = "explore", s.explore_steps, 0
             self.excursions += 1
-        if self.mode == "explore" and self.state is not None:
+        if self.mode == "explore" and self._explore_left > 0 and self.state is not None:
             mean = self.tables["mean"][self.state]
             x = mean + self.tables["sigma"][self.state] * self.rng.standard_normal(self.mdp.k)
             levels = np.clip(np.rint(x), 0, self.mdp.n_levels - 1).astype(np.int64)
             target = self.mdp.state_of([int(v) for v in levels])
             kind = "explore"
-            self._explore_left -= 1
-            if self._explore_left <= 0:
-                self.mode = "decide"
+            self._explore_left -= 1  # at 0: the excursion's last step; measured() decides
         elif self.mode == "trial" and self._trial_path:
             target = self._trial_path.popleft()
             kind = "trial" if target in self._trial and self.state in self._trial else "approach"
@@ -231,15 +208,17 @@ class Refiner:
         elif self.mode == "trial" and not self._trial_path:
             self._trial_path.extend(self._trial[(self._trial.index(target) + 1) :])
             self._trial_path.extend(self._trial[: self._trial.index(target) + 1])
-        if self.mode == "decide":
+        if self.mode == "explore" and self._explore_left <= 0:
             self._propose()
         return switch
 
     def _update(self, origin: int, target: int, x: AnyArray, displacement_mm: float) -> None:
         states = np.array([origin], dtype=np.int64)
         actions = np.array([target], dtype=np.int64)
-        rewards = np.array([displacement_mm / REWARD_SCALE_MM])
-        delta = td_errors(states, actions, rewards, self.tables["value"], GAMMA)
+        # the relearning runs' discount and reward units (controller.learn), so the critic the
+        # tables came with stays in its own scale
+        rewards = np.array([displacement_mm / DEFAULT_REWARD_SCALE_MM])
+        delta = td_errors(states, actions, rewards, self.tables["value"], DEFAULT_GAMMA)
         apply_update(
             states,
             np.asarray(x, dtype=np.float64)[None, :],
@@ -274,9 +253,7 @@ class Refiner:
                 return
             self._references.remove(reference)
             cycle = reference
-            here = self.mdp.levels_array([self.state])[0]
-            nearest = int(np.argmin(np.abs(self.mdp.levels_array(cycle) - here).sum(axis=1)))
-            joined = cycle[nearest]
+            joined = cycle[int(nearest_gait_steps(self.mdp, [self.state], cycle)[0])]
             approach = [] if joined == self.state else [joined]
         at = cycle.index(joined)  # the approach ends on the cycle, then whole laps of it
         self._trial = list(cycle)

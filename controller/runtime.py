@@ -67,7 +67,7 @@ from controller.learn import (
 )
 from controller.odometry import Odometer
 from controller.paths import default_state_dir
-from controller.refine import Refiner, RefineSettings
+from controller.refine import Refiner
 from controller.sdnotify import Notifier
 from controller.segments import ServoMap, make_segments
 from controller.server import CommandError
@@ -800,19 +800,12 @@ class Runtime:
             raise ValueError("the file holds a gait without a factored learner's tables")
         if stored.working != working:
             raise ValueError(f"learned for segments {list(stored.working)}")
-        config = self.settings.refine
         refiner = Refiner(
             self.settings.params,
             working,
             gait,
             stored.arrays,
-            RefineSettings(
-                explore_every_steps=config.explore_every_steps,
-                explore_steps=config.explore_steps,
-                sigma_levels=config.sigma_levels,
-                trial_steps=config.trial_steps,
-                switch_margin=config.switch_margin,
-            ),
+            self.settings.refine,
             seed=len(self.resumes),
             references=(two_motion_gait(len(working)), regressive_wave(len(working))),
         )

@@ -69,7 +69,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Final, TextIO
 
-from controller.cliutil import EXIT_USAGE, OneLineParser, positive_int
+from controller.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
 from controller.errors import WormdError
 from controller.paths import client_socket_path
 from controller.server import MAX_LINE_BYTES
@@ -539,17 +539,6 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not 0 < value < math.inf:
         raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
-    return value
-
-
-def non_negative_int(text: str) -> int:
-    """An argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text}")
     return value
 
 

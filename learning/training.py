@@ -16,6 +16,8 @@ import numpy.typing as npt
 
 ALGORITHMS = ("actor-critic", "actor-critic-factored", "q-learning")
 OBJECTIVES = ("mm_per_step", "mm_per_s")
+#: A step's reward is its progress divided by this (keeps the tables' values near 1).
+DEFAULT_REWARD_SCALE_MM = 10.0
 
 Progress = Callable[[int], None]
 
@@ -51,7 +53,7 @@ class TrainConfig:
     sigma_init: float | None = None  # None: the learner's default (wide: near-uniform actions)
     sigma_min: float | None = None  # None: the learner's default
     temperature: float = 1.0  # Boltzmann selection (Q-learning)
-    reward_scale_mm: float = 10.0  # reward = progress / reward_scale_mm
+    reward_scale_mm: float = DEFAULT_REWARD_SCALE_MM  # reward = progress / reward_scale_mm
     parallel_episodes: int = 1  # episodes run in lockstep (1 = the paper's sequential trials)
 
     def __post_init__(self) -> None:

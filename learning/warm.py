@@ -75,16 +75,28 @@ def project_policy(
     }
 
 
+def nearest_gait_steps(
+    mdp: GaitMDP, states: Sequence[int] | IntArray, cycle: Sequence[int]
+) -> IntArray:
+    """For each of ``states``, the index in the gait ``cycle`` of the gait state nearest to it,
+    in level steps summed over the segments (ties: the earlier gait step)."""
+    if not len(cycle):
+        raise ValueError("an empty gait has no nearest step")
+    gait_levels = mdp.levels_array(np.asarray(cycle, dtype=np.int64))  # (C, k)
+    levels = mdp.levels_array(np.asarray(states, dtype=np.int64))  # (N, k)
+    distance = np.abs(levels[:, None, :] - gait_levels[None, :, :]).sum(axis=2)  # (N, C)
+    nearest: IntArray = np.argmin(distance, axis=1).astype(np.int64)
+    return nearest
+
+
 def gait_policy(mdp: GaitMDP, cycle: Sequence[int]) -> dict[str, AnyArray]:
-    """Factored tables for ``mdp`` that follow the gait ``cycle`` (states of ``mdp``)."""
+    """Factored tables for ``mdp`` that follow the gait ``cycle`` (states of ``mdp``): from any
+    state, to the successor of the gait state nearest to it."""
     if not cycle:
         raise ValueError("an empty gait gives no policy")
     gait = np.asarray(cycle, dtype=np.int64)
-    gait_levels = mdp.levels_array(gait)  # (C, k)
     successors = mdp.levels_array(np.roll(gait, -1)).astype(np.float64)
-    levels = mdp.levels_array(np.arange(mdp.n_states, dtype=np.int64))  # (S, k)
-    distance = np.abs(levels[:, None, :] - gait_levels[None, :, :]).sum(axis=2)  # (S, C)
-    nearest = np.argmin(distance, axis=1)  # ties: the earlier gait step
+    nearest = nearest_gait_steps(mdp, np.arange(mdp.n_states, dtype=np.int64), cycle)
     return {
         "mean": successors[nearest],
         "value": np.zeros(mdp.n_states),

@@ -14,7 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.refine import Refiner, RefineSettings
+from controller.config import RefineConfig, config_from_mapping
+from controller.errors import ConfigError
+from controller.refine import Refiner
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.train import train
@@ -78,7 +80,7 @@ def test_a_wrong_model_is_corrected_by_measured_steps():
     narrow = world(230.0)
     start_speed = narrow.cycle_speed(list(cycle))[1]
     model = GaitMDP(RobotParams(), WORKING)
-    refiner = Refiner(RobotParams(), WORKING, gait_of(model, cycle), arrays, RefineSettings())
+    refiner = Refiner(RobotParams(), WORKING, gait_of(model, cycle), arrays, RefineConfig())
     _mean, switches = walk(refiner, narrow, 1500)
     assert switches, "the refiner never found a faster gait in the narrower pipe"
     speeds = [start_speed] + [narrow.cycle_speed(s["cycle"])[1] for s in switches]
@@ -98,7 +100,7 @@ def test_a_right_model_keeps_its_optimal_gait():
         WORKING,
         gait_of(model, best.cycle),
         arrays,
-        RefineSettings(),
+        RefineConfig(),
         seed=3,
         references=(two_motion_gait(3), regressive_wave(3)),
     )
@@ -118,7 +120,7 @@ def test_without_exploring_only_the_critic_learns():
         WORKING,
         gait_of(model, cycle),
         arrays,
-        RefineSettings(explore_steps=0),
+        RefineConfig(explore_steps=0),
     )
     before = {name: table.copy() for name, table in refiner.tables.items()}
     _mean, switches = walk(refiner, world(230.0), 200)
@@ -137,10 +139,10 @@ def test_bad_tables_and_gaits_are_refused():
             WORKING,
             gait_of(model, cycle),
             {"mean": arrays["mean"][:10], "value": arrays["value"]},
-            RefineSettings(),
+            RefineConfig(),
         )
     off_levels = Gait("odd", ((33.0,) * 6, (0.0,) * 6))
     with pytest.raises(ValueError, match="not one of the levels"):
-        Refiner(RobotParams(), WORKING, off_levels, arrays, RefineSettings())
-    with pytest.raises(ValueError, match="trial_steps"):
-        RefineSettings(trial_steps=1)
+        Refiner(RobotParams(), WORKING, off_levels, arrays, RefineConfig())
+    with pytest.raises(ConfigError, match=r"refine\.trial_steps"):
+        config_from_mapping({"refine": {"trial_steps": 1}})
