@@ -4,11 +4,11 @@ Run from the repository root: ``.venv/bin/python bench/faults.py [--only NAME,..
 JSON object on stdout (a line per scenario on stderr). Each scenario runs ``wormsim --pty
 --lockstep`` and ``wormd`` in their own processes (``sim.scenario``); the keys:
 
-* ``detect_cycles_max``: the slowest detection of a dead or stuck servo, in control cycles from
-  the fault's onset; ``overheat_detect_s_max``: of an overheating servo, in seconds from the
-  onset of the extra heat, so including the time it takes to reach its cut-out (the detector
-  itself reacts to the cut-out flag in the first reply that carries it; the harness does not
-  yet see when the cut-out happened, so the detector's own latency is not separated out);
+* ``detect_cycles_max``: the slowest detection of a dead, stuck or overheating servo, in control
+  cycles: a dead or stuck one from the fault's onset, an overheating one from its cut-out (the
+  servo switching its torque off at its temperature limit, as the simulator's report shows it);
+  ``overheat_detect_s_max``: of an overheating servo, in seconds from the onset of the extra
+  heat, so including the time the servo takes to heat up to its cut-out;
 * ``detect_steps_max``: the slowest detection of a broken link or a weak servo, in gait steps;
 * ``misattributed``: detections naming a segment no fault was put on; ``false_positives`` the
   same over the scenarios that inject only harmless faults or none;
@@ -89,7 +89,13 @@ def main(argv: list[str] | None = None) -> int:
             for d in r["detections"][:1]
         ]
 
-    cycles = [d["latency_cycles"] for d in detections(CYCLE_KINDS) if d["latency_cycles"]]
+    cycles = [
+        d["latency_cycles"] for d in detections(CYCLE_KINDS) if d["latency_cycles"] is not None
+    ] + [
+        d["latency_from_cut_out_cycles"]
+        for d in detections(("overheating",))
+        if d["latency_from_cut_out_cycles"] is not None
+    ]
     steps = [d["latency_steps"] for d in detections(STEP_KINDS) if d["latency_steps"] is not None]
     report["detect_cycles_max"] = max(cycles) if cycles else None
     report["detect_steps_max"] = max(steps) if steps else None

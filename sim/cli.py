@@ -9,7 +9,9 @@
 the host's control cycle) instead of following the wall clock: the clock a daemon in lockstep
 mode (``loop.clock: lockstep``) shares with it, so a run gives the same figures on any machine.
 ``--report FILE``: after each such cycle one JSON line ``{"t_s": ..., "x_mm": ...}`` with the
-robot's true tail position (what the simulated-fault harness measures speeds with).
+robot's true tail position (what the simulated-fault harness measures speeds with), and
+``"cut_out": [IDS]`` while servos have switched their torque off for over-temperature (so the
+harness times an overheating servo's detection from its cut-out).
 ``--control PATH``: a Unix socket at PATH through which faults are injected and cleared while
 the simulator runs (JSON lines, see :mod:`sim.control`; the daemon's ``sim.control_socket``):
 how a fault lands exactly at a gait step. It is listening before the tty path is printed.
@@ -220,7 +222,9 @@ class _PtyServer:
         if self.report is not None and self.robot.elapsed_s != self._reported_s:
             self._reported_s = self.robot.elapsed_s
             x_mm = self.robot.true_position_mm
-            self.report.write(f'{{"t_s": {self._reported_s:.6f}, "x_mm": {x_mm:.4f}}}\n')
+            hot = self.robot.cut_out_ids()
+            extra = f', "cut_out": {hot}' if hot else ""  # over-temperature cut-outs in force
+            self.report.write(f'{{"t_s": {self._reported_s:.6f}, "x_mm": {x_mm:.4f}{extra}}}\n')
             self.report.flush()
 
     def send_due(self) -> None:

@@ -319,6 +319,11 @@ class SimRobot:
             raise KeyError(f"no servo with ID {servo_id}")
         return found[0]
 
+    def cut_out_ids(self) -> list[int]:
+        """The servos whose over-temperature cut-out has switched their torque off just now."""
+        with self._lock:
+            return [s.servo_id for s in self.servos if s.thermal_error]
+
     def servo_states(self) -> list[ServoState]:
         """A snapshot of every servo, segment by segment."""
         with self._lock:

@@ -56,8 +56,10 @@ for a step fault also the daemon's ``state`` of it and ``sim_at_s``, the simulat
 it went in (a whole number of periods: the goal packets so far, plus one for the torque-on write
 before the first cycle, which moves that clock too). Detection latencies count from the onset of
 the fault on the segment named (``latency_steps``: the steps that ended after it, up to the
-verdict); the segments a fault took effect on are the ones a detection may name without being a
-false positive.
+verdict); an overheating servo's detection also from its cut-out, the cycle in which the
+simulator's report first shows its torque switched off at its temperature limit
+(``cut_out_cycle``, ``latency_from_cut_out_cycles``). The segments a fault took effect on are the
+ones a detection may name without being a false positive.
 """
 
 from __future__ import annotations
@@ -278,12 +280,12 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
     return summarise(scenario, final, positions, period, daemon_status)
 
 
-def _speed_between(positions: list[dict[str, float]], t0_s: float, t1_s: float) -> float:
+def _speed_between(positions: list[dict[str, Any]], t0_s: float, t1_s: float) -> float:
     """The true mean speed (mm/s) from ``t0_s`` to ``t1_s`` on the shared clock."""
     return (_x_at(positions, t1_s) - _x_at(positions, t0_s)) / max(t1_s - t0_s, 1e-9)
 
 
-def _x_at(positions: list[dict[str, float]], t_s: float) -> float:
+def _x_at(positions: list[dict[str, Any]], t_s: float) -> float:
     before = [p for p in positions if p["t_s"] <= t_s]
     return before[-1]["x_mm"] if before else (positions[0]["x_mm"] if positions else 0.0)
 
@@ -291,7 +293,7 @@ def _x_at(positions: list[dict[str, float]], t_s: float) -> float:
 def summarise(
     scenario: dict[str, Any],
     final: dict[str, Any],
-    positions: list[dict[str, float]],
+    positions: list[dict[str, Any]],
     period: float,
     daemon_status: int,
 ) -> dict[str, Any]:
@@ -331,8 +333,23 @@ def summarise(
         # a step fault starts as a step begins, in the cycle the step before it ended: that
         # step is not one the detection took
         at_boundary = bool(own) and min(own)[1]
+        # an overheating servo: its own cut-out, as the simulator reported it (the reads of
+        # daemon cycle c see the simulator at (c + 1) periods: the torque-on write counts too)
+        cut_out_s = next(
+            (
+                p["t_s"]
+                for p in positions
+                if set(p.get("cut_out", ())) & set(failure.get("servos") or ())
+            ),
+            None,
+        )
+        cut_out_cycle = None if cut_out_s is None else round(cut_out_s / period) - 1
         detections.append(
             {
+                "cut_out_cycle": cut_out_cycle,
+                "latency_from_cut_out_cycles": None
+                if cut_out_cycle is None
+                else failure["cycle"] - cut_out_cycle,
                 "segment": failure["segment"],
                 "kind": failure["kind"],
                 "reason": failure["reason"],

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+from collections.abc import Iterator
 
 import pytest
+
+from tests.processes import Processes
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -18,3 +21,12 @@ def pytest_pyfunc_call(pyfuncitem: pytest.Function) -> bool | None:
     kwargs = {name: pyfuncitem.funcargs[name] for name in names}
     asyncio.run(function(**kwargs))
     return True
+
+
+@pytest.fixture
+def processes() -> Iterator[Processes]:
+    """Start wormsim and wormd processes; what still runs at the end is killed."""
+    started = Processes()
+    yield started
+    ended = started.close()
+    assert not ended, ended

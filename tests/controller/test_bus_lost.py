@@ -18,7 +18,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import textwrap
 import time
@@ -702,82 +701,57 @@ def test_bad_values_of_the_new_keys_name_the_key(tmp_path, text, message) -> Non
 
 
 @pytest.mark.timeout(90)
-def test_wormd_on_a_tty_whose_far_end_dies_holds_reports_and_exits_1(short_dir):
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "--pty", "--segments", "6"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
+def test_wormd_on_a_tty_whose_far_end_dies_holds_reports_and_exits_1(short_dir, processes):
+    sim, tty = processes.wormsim("--pty", "--segments", "6")
+    assert tty.startswith("/dev/pts/"), tty
+    socket_path = short_dir / "wormd.sock"
+    port = short_dir / "wormd-rs485"  # the adapter's link, as the udev rule makes it
+    port.symlink_to(tty)
+    config = short_dir / "wormd.yaml"
+    config.write_text(
+        textwrap.dedent(
+            f"""\
+            bus:
+              port: {port}
+              reconnect_interval_s: 0.2
+              lost_exit_s: 2.0
+            logging:
+              format: json
+            """
+        )
     )
-    wormd = None
+    wormd = processes.wormd(
+        "--config",
+        str(config),
+        "--socket",
+        str(socket_path),
+        "--state-dir",
+        str(short_dir / "state"),
+    )
+    wait_for_daemon(socket_path, wormd, 20.0)
+    assert request_sync(socket_path, "walk")["ok"]
+    time.sleep(0.5)
+    port.unlink()  # unplugged: udev removes the link (a new pty may get the old number)
+    sim.send_signal(signal.SIGKILL)  # the far end of the tty is gone: EIO from now on
+    sim.wait()
+    killed_at = time.monotonic()
+    status: dict[str, Any] = {}
+    while time.monotonic() < killed_at + 1.5:
+        status = request_sync(socket_path, "status")["result"]
+        if status["bus"]["lost"]:
+            break
+        time.sleep(0.05)
+    assert status["bus"]["lost"] is True and status["state"] == "holding", status["bus"]
+    assert all(seg["health"] == "ok" for seg in status["segments"])
     try:
-        assert sim.stdout is not None
-        tty = sim.stdout.readline().strip()
-        assert tty.startswith("/dev/pts/"), tty
-        socket_path = short_dir / "wormd.sock"
-        port = short_dir / "wormd-rs485"  # the adapter's link, as the udev rule makes it
-        port.symlink_to(tty)
-        config = short_dir / "wormd.yaml"
-        config.write_text(
-            textwrap.dedent(
-                f"""\
-                bus:
-                  port: {port}
-                  reconnect_interval_s: 0.2
-                  lost_exit_s: 2.0
-                logging:
-                  format: json
-                """
-            )
-        )
-        wormd = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "controller.daemon",
-                "--config",
-                str(config),
-                "--socket",
-                str(socket_path),
-                "--state-dir",
-                str(short_dir / "state"),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-        wait_for_daemon(socket_path, wormd, 20.0)
-        assert request_sync(socket_path, "walk")["ok"]
-        time.sleep(0.5)
-        port.unlink()  # unplugged: udev removes the link (a new pty may get the old number)
-        sim.send_signal(signal.SIGKILL)  # the far end of the tty is gone: EIO from now on
-        sim.wait()
-        killed_at = time.monotonic()
-        status: dict[str, Any] = {}
-        while time.monotonic() < killed_at + 1.5:
-            status = request_sync(socket_path, "status")["result"]
-            if status["bus"]["lost"]:
-                break
-            time.sleep(0.05)
-        assert status["bus"]["lost"] is True and status["state"] == "holding", status["bus"]
-        assert all(seg["health"] == "ok" for seg in status["segments"])
-        try:
-            out, _ = wormd.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            wormd.kill()
-            pytest.fail(f"wormd did not exit: {wormd.communicate()[0][-4000:]}")
-        assert wormd.returncode == 1, out
-        assert time.monotonic() - killed_at >= 2.0 - 0.1  # lost since its cycle began
-        records = [
-            json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"
-        ]
-        names = [record["event"] for record in records]
-        assert names.count("bus_lost") == 1, names
-        assert "bus_lost_giving_up" in names and "segment_failed" not in names
-        assert "bus.lost_exit_s" in out.splitlines()[-1]  # the one line on stderr
-    finally:
-        for process in (wormd, sim):
-            if process is not None and process.poll() is None:
-                process.kill()
-                process.wait()
+        out, _ = wormd.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        wormd.kill()
+        pytest.fail(f"wormd did not exit: {wormd.communicate()[0][-4000:]}")
+    assert wormd.returncode == 1, out
+    assert time.monotonic() - killed_at >= 2.0 - 0.1  # lost since its cycle began
+    records = [json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"]
+    names = [record["event"] for record in records]
+    assert names.count("bus_lost") == 1, names
+    assert "bus_lost_giving_up" in names and "segment_failed" not in names
+    assert "bus.lost_exit_s" in out.splitlines()[-1]  # the one line on stderr

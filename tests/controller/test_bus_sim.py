@@ -10,8 +10,6 @@ from __future__ import annotations
 import asyncio
 import itertools
 import os
-import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 
@@ -246,37 +244,28 @@ def test_echoing_adapter_through_the_simulator():
 
 
 @pytest.mark.timeout(30)
-def test_bus_through_a_real_tty_to_wormsim_in_its_own_process():
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "--pty", "--segments", "6"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert proc.stdout is not None
-        path = proc.stdout.readline().strip()
-        assert path.startswith("/dev/pts/"), path
+def test_bus_through_a_real_tty_to_wormsim_in_its_own_process(processes):
+    proc, path = processes.wormsim("--pty", "--segments", "6")
+    assert path.startswith("/dev/pts/"), path
 
-        async def go():
-            transport = SerialTransport.open(path)
-            assert transport.uses_fd
-            bus = Bus(transport, BusConfig(timeout_margin_s=0.02))
-            await torque_on(bus)
-            await bus.write_goals(goals_for([40.0] * 6))
-            await asyncio.sleep(0.5)
-            result = await bus.cycle(ReadPlan(ALL_IDS))
-            bus.close()
-            return bus, result
+    async def go():
+        transport = SerialTransport.open(path)
+        assert transport.uses_fd
+        bus = Bus(transport, BusConfig(timeout_margin_s=0.02))
+        await torque_on(bus)
+        await bus.write_goals(goals_for([40.0] * 6))
+        await asyncio.sleep(0.5)
+        result = await bus.cycle(ReadPlan(ALL_IDS))
+        bus.close()
+        return bus, result
 
-        bus, result = asyncio.run(go())
-        assert result.failed == ()
-        for servo_id, goal in goals_for([40.0] * 6).items():
-            reading = result.readings[servo_id]
-            assert reading is not None
-            assert reading["present_position"] == pytest.approx(goal, abs=0.5)
-        assert bus.counters.checksum_errors == 0
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+    bus, result = asyncio.run(go())
+    assert result.failed == ()
+    for servo_id, goal in goals_for([40.0] * 6).items():
+        reading = result.readings[servo_id]
+        assert reading is not None
+        assert reading["present_position"] == pytest.approx(goal, abs=0.5)
+    assert bus.counters.checksum_errors == 0
+    proc.terminate()
+    proc.wait(timeout=10)
     assert proc.returncode == 0

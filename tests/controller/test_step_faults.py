@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import shutil
-import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,7 +19,6 @@ from sim.faults import Fault
 from sim.params import RobotParams
 from sim.robot import SimRobot
 from tests.controller.test_daemon import call, make_config, running
-from tests.sim.test_pty import first_line, wormsim_command
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -132,29 +130,9 @@ async def test_step_fault_arguments_are_checked_and_a_clear_drops_waiting_ones(s
     assert robot.active_faults() == [] and robot.pending_faults() == []
 
 
-@pytest.fixture
-def wormsim() -> Iterator[list[subprocess.Popen[str]]]:
-    started: list[subprocess.Popen[str]] = []
-    yield started
-    for proc in started:
-        alive = proc.poll() is None
-        if alive:
-            proc.kill()
-        _out, err = proc.communicate(timeout=5)
-        assert alive, f"wormsim ended during the test ({proc.returncode}): {err}"
-
-
-def start_wormsim(started: list[subprocess.Popen[str]], *args: str) -> str:
-    proc = subprocess.Popen(
-        wormsim_command("--pty", *args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    started.append(proc)
-    return first_line(proc)
-
-
-async def test_faults_go_to_a_separate_simulator_through_its_control_socket(short_dir, wormsim):
+async def test_faults_go_to_a_separate_simulator_through_its_control_socket(short_dir, processes):
     control = short_dir / "sim.sock"
-    tty = start_wormsim(wormsim, "--control", str(control))
+    _sim, tty = processes.wormsim("--pty", "--control", str(control), must_live=True)
     config = make_config(
         short_dir, "unused", bus={"port": tty}, sim={"control_socket": str(control)}
     )
@@ -183,8 +161,8 @@ async def test_faults_go_to_a_separate_simulator_through_its_control_socket(shor
         await simulator.close()
 
 
-async def test_an_unreachable_control_socket_is_an_error_reply_never_a_crash(short_dir, wormsim):
-    tty = start_wormsim(wormsim)  # no --control
+async def test_an_unreachable_control_socket_is_an_error_reply_never_a_crash(short_dir, processes):
+    _sim, tty = processes.wormsim("--pty", must_live=True)  # no --control
     nowhere = short_dir / "nowhere.sock"
     config = make_config(
         short_dir, "unused", bus={"port": tty}, sim={"control_socket": str(nowhere)}
@@ -204,8 +182,8 @@ async def test_an_unreachable_control_socket_is_an_error_reply_never_a_crash(sho
         assert status["state"] == "walking" and not task.done()
 
 
-async def test_without_a_simulator_there_is_no_fault_injection(short_dir, wormsim):
-    tty = start_wormsim(wormsim)
+async def test_without_a_simulator_there_is_no_fault_injection(short_dir, processes):
+    _sim, tty = processes.wormsim("--pty", must_live=True)
     async with running(make_config(short_dir, "unused", bus={"port": tty})) as (path, _task):
         reply = await request(path, "fault", {"action": "inject", "servo": 3, "kind": "dead"})
         assert reply["error"]["code"] == "not_sim"

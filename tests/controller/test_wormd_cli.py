@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -85,66 +82,34 @@ def test_a_port_that_does_not_exist_is_one_line_and_exit_1(short_dir, capsys):
 
 
 @pytest.mark.timeout(90)
-def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir):
+def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir, processes):
     """The product as on the robot: wormd on a tty, the servos in another process."""
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sim.cli", "--pty", "--segments", "6"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    _sim, tty = processes.wormsim("--pty", "--segments", "6")
+    assert tty.startswith("/dev/pts/"), tty
+    socket_path = short_dir / "wormd.sock"
+    wormd = processes.wormd(
+        "--port", tty, "--socket", str(socket_path), "--state-dir", str(short_dir / "state")
     )
-    wormd = None
-    try:
-        assert sim.stdout is not None
-        tty = sim.stdout.readline().strip()
-        assert tty.startswith("/dev/pts/"), tty
-        socket_path = short_dir / "wormd.sock"
-        wormd = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "controller.daemon",
-                "--port",
-                tty,
-                "--socket",
-                str(socket_path),
-                "--state-dir",
-                str(short_dir / "state"),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
-        wait_for_daemon(socket_path, wormd, 20.0)
-        for _ in range(100):  # a few cycles, so that every servo has been read since start
-            status = request_sync(socket_path, "status")["result"]
-            if status["loop"]["cycles"] >= 5:
-                break
-            time.sleep(0.05)
-        assert status["sim"] is None  # a real tty: the daemon cannot see the true position
-        # every servo has answered (a reply may miss its timeout now and then on a busy machine)
-        assert all(
-            s["position_deg"] is not None for seg in status["segments"] for s in seg["servos"]
-        )
-        refused = request_sync(
-            socket_path, "fault", {"action": "inject", "servo": 3, "kind": "dead"}
-        )
-        assert refused["ok"] is False and refused["error"]["code"] == "not_sim"
-        assert request_sync(socket_path, "walk")["ok"]
-        time.sleep(2.0)
+    wait_for_daemon(socket_path, wormd, 20.0)
+    for _ in range(100):  # a few cycles, so that every servo has been read since start
         status = request_sync(socket_path, "status")["result"]
-        assert status["odometry_mm"] > 50.0 and status["gait"]["step"] >= 2
-        assert status["bus"]["checksum_errors"] == 0
-        assert status["bus"]["failures"] <= 0.01 * status["bus"]["requests"]
-        wormd.send_signal(signal.SIGTERM)
-        out, _ = wormd.communicate(timeout=20)
-        assert wormd.returncode == 0, out
-        lines = [json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"]
-        assert any(rec["event"] == "ready" for rec in lines)  # JSON lines off a terminal
-        assert any(rec["event"] == "loop" for rec in lines)  # the summary line per second
-    finally:
-        for process in (wormd, sim):
-            if process is not None and process.poll() is None:
-                process.kill()
-                process.wait()
+        if status["loop"]["cycles"] >= 5:
+            break
+        time.sleep(0.05)
+    assert status["sim"] is None  # a real tty: the daemon cannot see the true position
+    # every servo has answered (a reply may miss its timeout now and then on a busy machine)
+    assert all(s["position_deg"] is not None for seg in status["segments"] for s in seg["servos"])
+    refused = request_sync(socket_path, "fault", {"action": "inject", "servo": 3, "kind": "dead"})
+    assert refused["ok"] is False and refused["error"]["code"] == "not_sim"
+    assert request_sync(socket_path, "walk")["ok"]
+    time.sleep(2.0)
+    status = request_sync(socket_path, "status")["result"]
+    assert status["odometry_mm"] > 50.0 and status["gait"]["step"] >= 2
+    assert status["bus"]["checksum_errors"] == 0
+    assert status["bus"]["failures"] <= 0.01 * status["bus"]["requests"]
+    wormd.send_signal(signal.SIGTERM)
+    out, _ = wormd.communicate(timeout=20)
+    assert wormd.returncode == 0, out
+    lines = [json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"]
+    assert any(rec["event"] == "ready" for rec in lines)  # JSON lines off a terminal
+    assert any(rec["event"] == "loop" for rec in lines)  # the summary line per second

@@ -126,6 +126,36 @@ def test_step_and_timed_faults_are_summarised_from_their_onsets():
     assert result["failed_expectations"] == ["faults[2] (dead at step 90) never took effect"]
 
 
+def test_an_overheating_servo_is_timed_from_its_cut_out_as_well_as_from_the_heat():
+    period = 0.05
+    loaded = {
+        "name": "x",
+        "segments": 6,
+        "duration_s": 10.0,
+        "expect": {"detected_segments": [2]},
+        "faults": [{"kind": "overheating", "servo": 10, "heat_w": 400.0, "at_s": 1.0}],
+    }
+    final = {
+        "state": "holding",
+        "loop": {"cycles": 200},
+        "failures": [
+            {"segment": 2, "servos": [10], "kind": "overheated", "reason": "r", "cycle": 121,
+             "step": 9},
+        ],
+    }  # fmt: skip
+    # the simulator's report shows servo 10 cut out from 6.0 s: 120 periods, which the reads of
+    # daemon cycle 119 see (the torque-on write moved that clock one period before cycle 0); a
+    # hot servo of another segment is not this detection's
+    positions = [
+        {"t_s": i * period, "x_mm": i * 1.0}
+        | ({"cut_out": [10]} if i >= 120 else {"cut_out": [3]} if i >= 60 else {})
+        for i in range(201)
+    ]
+    (detection,) = scenario.summarise(loaded, final, positions, period, 0)["detections"]
+    assert detection["cut_out_cycle"] == 119 and detection["latency_from_cut_out_cycles"] == 2
+    assert detection["latency_cycles"] == 101 and detection["latency_s"] == pytest.approx(5.05)
+
+
 @pytest.mark.parametrize(
     ("fault", "message"),
     [

@@ -30,7 +30,7 @@ from sim.control import (
 from sim.faults import Fault, FaultKind
 from sim.params import RobotParams
 from sim.robot import SimRobot
-from tests.sim.test_pty import first_line, wormsim_command
+from tests.processes import wormsim_command
 
 # ---------------------------------------------------------------------------------------------
 # The requests, on a robot in this process
@@ -140,24 +140,6 @@ def short_dir() -> Iterator[Path]:
     shutil.rmtree(path, ignore_errors=True)
 
 
-@pytest.fixture
-def wormsim() -> Iterator[list[subprocess.Popen[str]]]:
-    started: list[subprocess.Popen[str]] = []
-    yield started
-    for proc in started:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate(timeout=5)  # and close its pipes
-
-
-def start(started: list[subprocess.Popen[str]], *args: str) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen(
-        wormsim_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
-    started.append(proc)
-    return proc, first_line(proc)
-
-
 class LineClient:
     """A plain blocking client: one JSON line out, one back."""
 
@@ -190,9 +172,9 @@ def answers(port: serial.Serial, servo_id: int) -> bool:
 
 
 @pytest.mark.timeout(30)
-def test_inject_and_clear_through_the_socket_of_a_running_simulator(wormsim, short_dir):
+def test_inject_and_clear_through_the_socket_of_a_running_simulator(processes, short_dir):
     control = short_dir / "sim.sock"
-    proc, tty = start(wormsim, "--pty", "--segments", "1", "--control", str(control))
+    proc, tty = processes.wormsim("--pty", "--segments", "1", "--control", str(control))
     client = LineClient(control)
     with serial.Serial(tty, 115200, timeout=0.3) as port:
         assert answers(port, 1)
@@ -232,12 +214,12 @@ def test_inject_and_clear_through_the_socket_of_a_running_simulator(wormsim, sho
 
 
 @pytest.mark.timeout(30)
-def test_a_timed_fault_from_the_fault_file_clears_itself(wormsim, short_dir):
+def test_a_timed_fault_from_the_fault_file_clears_itself(processes, short_dir):
     faults = short_dir / "faults.yaml"
     faults.write_text("faults:\n  - {kind: dead, servo: 2, duration_s: 0.5}\n")
     control = short_dir / "sim.sock"
-    _proc, tty = start(
-        wormsim, "--pty", "--segments", "1", "--faults", str(faults), "--control", str(control)
+    _proc, tty = processes.wormsim(
+        "--pty", "--segments", "1", "--faults", str(faults), "--control", str(control)
     )
     client = LineClient(control)
     with serial.Serial(tty, 115200, timeout=0.3) as port:
@@ -252,9 +234,9 @@ def test_a_timed_fault_from_the_fault_file_clears_itself(wormsim, short_dir):
 
 
 @pytest.mark.timeout(30)
-def test_the_daemons_client(wormsim, short_dir):
+def test_the_daemons_client(processes, short_dir):
     control = short_dir / "sim.sock"
-    start(wormsim, "--pty", "--segments", "1", "--control", str(control))
+    processes.wormsim("--pty", "--segments", "1", "--control", str(control))
 
     async def session() -> None:
         client = SimControlClient(control, timeout_s=2.0)
@@ -303,7 +285,7 @@ def test_the_daemons_client_says_clearly_when_nobody_answers(short_dir):
 
 
 @pytest.mark.timeout(30)
-def test_the_control_path_must_be_free(wormsim, short_dir):
+def test_the_control_path_must_be_free(processes, short_dir):
     regular = short_dir / "file"
     regular.write_text("mine\n")
     result = subprocess.run(
@@ -323,7 +305,7 @@ def test_the_control_path_must_be_free(wormsim, short_dir):
     leftover = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     leftover.bind(str(control))
     leftover.close()
-    _proc, _tty = start(wormsim, "--pty", "--segments", "1", "--control", str(control))
+    _proc, _tty = processes.wormsim("--pty", "--segments", "1", "--control", str(control))
     first = LineClient(control)
     assert first.ask(cmd="faults")["ok"]
     second = subprocess.run(

@@ -3,59 +3,20 @@
 from __future__ import annotations
 
 import os
-import select
 import signal
 import subprocess
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import serial
 
 from controller import protocol as p
-
-WORMSIM = Path(sys.executable).with_name("wormsim")
-
-
-def wormsim_command(*args: str) -> list[str]:
-    if WORMSIM.exists():
-        return [str(WORMSIM), *args]
-    return [sys.executable, "-m", "sim.cli", *args]
-
-
-def first_line(proc: subprocess.Popen[str], timeout_s: float = 5.0) -> str:
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
-    assert ready, "wormsim printed no tty path in time"
-    return proc.stdout.readline().strip()
-
-
-@pytest.fixture
-def wormsim() -> Iterator[list[subprocess.Popen[str]]]:
-    started: list[subprocess.Popen[str]] = []
-    yield started
-    for proc in started:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-
-
-def start(started: list[subprocess.Popen[str]], *args: str) -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        wormsim_command(*args),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    started.append(proc)
-    return proc
+from tests.processes import wormsim_command
 
 
 @pytest.mark.timeout(20)
-def test_serves_the_protocol_on_a_pty(wormsim):
-    proc = start(wormsim, "--pty", "--segments", "2")
-    path = first_line(proc)
+def test_serves_the_protocol_on_a_pty(processes):
+    proc, path = processes.wormsim("--pty", "--segments", "2")
     assert path.startswith("/dev/")
     assert os.path.exists(path)
     with serial.Serial(path, 115200, timeout=1) as port:
@@ -78,11 +39,10 @@ def test_serves_the_protocol_on_a_pty(wormsim):
 
 
 @pytest.mark.timeout(20)
-def test_sigint_stops_cleanly_and_faults_apply(wormsim, tmp_path: Path):
+def test_sigint_stops_cleanly_and_faults_apply(processes, tmp_path: Path):
     scenario = tmp_path / "faults.yaml"
     scenario.write_text("faults:\n  - {kind: dead, servo: 2}\n")
-    proc = start(wormsim, "--pty", "--segments", "1", "--faults", str(scenario), "--echo")
-    path = first_line(proc)
+    proc, path = processes.wormsim("--pty", "--segments", "1", "--faults", str(scenario), "--echo")
     with serial.Serial(path, 115200, timeout=0.3) as port:
         request = p.read_block(2, p.ReplySelect.PRESENT)
         port.write(request)
