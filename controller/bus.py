@@ -388,12 +388,8 @@ class Bus:
         self._framer.clear()
         await self._write(request, servo_id)
         cfg = self.config
-        deadline = (
-            self._line_free_at
-            + cfg.return_delay_s
-            + expected * cfg.byte_time_s
-            + cfg.timeout_margin_s
-        )
+        window_s = cfg.return_delay_s + expected * cfg.byte_time_s + cfg.timeout_margin_s
+        deadline = self._line_free_at + window_s  # from when the request has left the wire
         echo_left = len(request) if cfg.echo else 0
         received = 0
         failure: tuple[str, str] | None = None
@@ -434,7 +430,7 @@ class Bus:
             self._count(servo_id, "short_reads")
             return None, "short_read", f"reply stopped after {received} of {expected} bytes"
         self._count(servo_id, "timeouts")
-        return None, "timeout", f"no reply within {1000 * (deadline - self._line_free_at):.1f} ms"
+        return None, "timeout", f"no reply within {1000 * window_s:.1f} ms"
 
     def _ack(self, byte: int, servo_id: int) -> tuple[None, str | None, str]:
         if byte == proto.ACK_BYTE:

@@ -18,6 +18,10 @@ state of its own: the periods go on without bus traffic (the servos hold their l
 torque on), walking pauses to ``holding``, the port is reopened every ``bus.reconnect_interval_s``
 in a worker thread, and once servos answer on it they are taken over as at start; ``status``
 reports it under ``bus`` and in ``reason``. The watchdog is still pinged: the loop is healthy.
+A line on which no servo answers at all for ``health.dead_missed_cycles`` cycles in a row (cut
+past the adapter, or the servos' power off) is lost the same way: twenty-four servos going quiet
+in the same cycle is the line, not twenty-four failures, and latching every segment failed would
+leave the robot immobile until cleared by hand when the power comes back.
 
 Commands (the socket API; see ``controller.wormctl`` for their arguments) are served between
 cycles; none of them waits on the bus except ``estop``, which sends torque off at once (it waits
@@ -372,6 +376,7 @@ class Runtime:
         self.ready = asyncio.Event()
         # the bus lost (its port failed): hold, retry, report (see _while_bus_lost)
         self.bus_lost_since_s: float | None = None  # runtime clock (now_s); None: the bus is up
+        self._silent_cycles = 0  # cycles in a row in which no servo answered
         self.bus_lost_error: str | None = None  # what the port said when it was lost
         self.bus_losses = 0
         self.bus_reconnects = 0  # successful ones: the port reopened and the servos taken over
@@ -553,9 +558,11 @@ class Runtime:
         failed_ids = [sid for k in health.failures for sid in self.servo_map.ids[k]]
         if failed_ids and self.stats.cycles % FAILED_PROBE_EVERY == 0:
             probe = failed_ids[(self.stats.cycles // FAILED_PROBE_EVERY) % len(failed_ids)]
+        asked = answered = 0
         for sid in ids:
             if sid != probe and sid in failed_ids:
                 continue
+            asked += 1
             plan = self.full_plan if sid == whole else self.plan
             # no retries for a servo that did not answer last time either: a dead servo's
             # timeouts would otherwise stretch each cycle before the verdict by ~20 ms a servo
@@ -563,11 +570,16 @@ class Runtime:
             result = await self.bus.transact(plan.request(sid), 0 if quick else None)
             reply = result.reply
             if reply is not None:
+                answered += 1
                 self._reading_of[sid].update(reply.fields(), int(reply.status))
                 health.observe_read(sid, OK, int(reply.status))
             else:
                 self._reading_of[sid].update(None)
                 health.observe_read(sid, MISS if result.error == "timeout" else CORRUPT)
+        if asked > 1 and answered == 0:
+            self._line_silent()  # raises BusLostError once it has lasted
+            return  # a cycle that says nothing of the servos: they hold their goals
+        self._silent_cycles = 0
         for segment in self.segments:
             segment.refresh(self.servo_map)
         angles = [seg.angle_deg for seg in self.segments]
@@ -937,6 +949,19 @@ class Runtime:
             await self._cycle(now_s)
         except BusLostError as exc:
             self._lose_bus(exc, now_s)
+
+    def _line_silent(self) -> None:
+        """A cycle in which no servo answered: not judged (nobody's misses count); after
+        ``health.dead_missed_cycles`` of them in a row, the bus is lost."""
+        self.health.discard_cycle()
+        self._silent_cycles += 1
+        cycles = self.settings.health.dead_missed_cycles
+        if self._silent_cycles >= cycles:
+            self._silent_cycles = 0
+            raise BusLostError(
+                f"no servo has answered for {cycles} cycles: the line is cut past the adapter, "
+                "or the servos have no power"
+            )
 
     def _lose_bus(self, exc: BusLostError, now_s: float) -> None:
         """The port failed: hold (walking pauses), report once, reopen it every interval."""

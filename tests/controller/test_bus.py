@@ -192,6 +192,10 @@ def test_echo_timeout_accounts_for_echo_bytes():
     bus = Bus(line, BusConfig(echo=True, retries=0, timeout_margin_s=0.0005))
     result = run(bus.transact(p.read_block(6, p.ReplySelect.PRESENT)))
     assert not result.ok and result.error == "timeout"
+    # the message names the window the reply had (it once named the time left: "-0.9 ms")
+    cfg = bus.config
+    window_ms = 1000 * (cfg.return_delay_s + 26 * cfg.byte_time_s + cfg.timeout_margin_s)
+    assert result.message == f"no reply within {window_ms:.1f} ms"
 
 
 def test_ack_and_nack():

@@ -497,6 +497,41 @@ async def test_a_port_back_without_servos_answering_on_it_is_still_lost(monkeypa
         assert status["failures"] == []
 
 
+async def test_a_line_on_which_no_servo_answers_is_a_lost_bus_not_six_failures(short_dir):
+    # the port is fine; the line past it is cut (or the servos lost their power): every reply
+    # is gone at once
+    robot = robot_on()
+    async with runtime_on("line-cut", short_dir, robot, reconnect_interval_s=0.1) as (
+        runtime,
+        _task,
+    ):
+        await runtime.handle("walk", {})
+        await asyncio.sleep(0.8)
+        cycles = runtime.stats.cycles
+        robot.inject(Fault(kind=FaultKind.LINE_DROP, value=1.0))
+        await until(lambda: runtime.bus_lost, 2.0)
+        # lost after dead_missed_cycles silent cycles (a cycle or two more on a busy machine)
+        assert runtime.stats.cycles - cycles <= runtime.settings.health.dead_missed_cycles + 2
+        status = runtime.status()
+        assert "no servo has answered for 3 cycles" in status["bus"]["lost_error"]
+        assert "line is cut" in status["reason"]
+        assert status["state"] == "holding" and status["failures"] == []
+        assert [seg["health"] for seg in status["segments"]] == ["ok"] * 6
+        await asyncio.sleep(0.5)  # it stays lost, and nobody's misses count meanwhile
+        assert runtime.bus_lost and runtime.status()["failures"] == []
+        assert runtime.bus.lost_error is None  # the port itself never failed
+        with pytest.raises(CommandError, match="walk waits until the bus is back"):
+            await runtime.handle("walk", {})
+        robot.clear()  # the line is mended
+        await until(lambda: not runtime.bus_lost, 2.0)
+        assert runtime.status()["bus"]["reconnects"] == 1
+        before_mm = robot.true_position_mm
+        await runtime.handle("walk", {})
+        await asyncio.sleep(1.0)
+        assert robot.true_position_mm > before_mm + 30.0
+        assert [seg["health"] for seg in runtime.status()["segments"]] == ["ok"] * 6
+
+
 async def test_with_lost_exit_s_the_loop_gives_up_after_that_long(monkeypatch, short_dir):
     adapter = Adapter(monkeypatch, "lost-exit")
     async with runtime_on(
