@@ -5,10 +5,12 @@ JSON object on stdout (a line per scenario on stderr). Each scenario runs ``worm
 --lockstep`` and ``wormd`` in their own processes (``sim.scenario``); the keys:
 
 * ``detect_cycles_max``: the slowest detection of a dead, stuck or overheating servo, in control
-  cycles: a dead or stuck one from the fault's onset, an overheating one from its cut-out (the
-  servo switching its torque off at its temperature limit, as the simulator's report shows it);
-  ``overheat_detect_s_max``: of an overheating servo, in seconds from the onset of the extra
-  heat, so including the time the servo takes to heat up to its cut-out;
+  cycles from when the fault shows on the line: a dead one from its onset, a stuck one from the
+  first cycle it is commanded away from where it sticks (one asked to hold still looks healthy),
+  an overheating one from its cut-out (torque off at its temperature limit), both as the
+  simulator's report shows them (``sim.scenario``); ``stuck_detect_cycles_max_from_onset``: a
+  stuck servo's from the fault's onset, whatever the gait was doing; ``overheat_detect_s_max``: an
+  overheating servo's in seconds from the onset of the extra heat, so with the heating up;
 * ``detect_steps_max``: the slowest detection of a broken link or a weak servo, in gait steps;
 * ``misattributed``: detections naming a segment no fault was put on; ``false_positives`` the
   same over the scenarios that inject only harmless faults or none;
@@ -39,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from sim import scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
-CYCLE_KINDS = ("dead", "stuck")
+CYCLE_KINDS = ("dead", "stuck", "overheating")
 STEP_KINDS = ("broken-link", "weak")
 HARMLESS = ("noisy-current", "intermittent", "slow", "line-noise", "healthy", "narrower")
 
@@ -90,14 +92,18 @@ def main(argv: list[str] | None = None) -> int:
         ]
 
     cycles = [
-        d["latency_cycles"] for d in detections(CYCLE_KINDS) if d["latency_cycles"] is not None
-    ] + [
-        d["latency_from_cut_out_cycles"]
-        for d in detections(("overheating",))
-        if d["latency_from_cut_out_cycles"] is not None
+        d["latency_cycles"]
+        if d["latency_from_shown_cycles"] is None
+        else d["latency_from_shown_cycles"]
+        for d in detections(CYCLE_KINDS)
+        if d["latency_cycles"] is not None
     ]
     steps = [d["latency_steps"] for d in detections(STEP_KINDS) if d["latency_steps"] is not None]
     report["detect_cycles_max"] = max(cycles) if cycles else None
+    from_onset = [
+        d["latency_cycles"] for d in detections(("stuck",)) if d["latency_cycles"] is not None
+    ]
+    report["stuck_detect_cycles_max_from_onset"] = max(from_onset) if from_onset else None
     report["detect_steps_max"] = max(steps) if steps else None
     heat = [d["latency_s"] for d in detections(("overheating",)) if d["latency_s"] is not None]
     report["overheat_detect_s_max"] = max(heat) if heat else None

@@ -9,9 +9,10 @@
 the host's control cycle) instead of following the wall clock: the clock a daemon in lockstep
 mode (``loop.clock: lockstep``) shares with it, so a run gives the same figures on any machine.
 ``--report FILE``: after each such cycle one JSON line ``{"t_s": ..., "x_mm": ...}`` with the
-robot's true tail position (what the simulated-fault harness measures speeds with), and
-``"cut_out": [IDS]`` while servos have switched their torque off for over-temperature (so the
-harness times an overheating servo's detection from its cut-out).
+robot's true tail position (what the simulated-fault harness measures speeds with), and the
+servos whose fault shows just then (``SimRobot.faults_showing``: ``"cut_out": [IDS]`` for an
+over-temperature cut-out, ``"stuck_away": [IDS]`` for a stuck servo commanded away from where
+it sticks), from which the harness times those detections.
 ``--control PATH``: a Unix socket at PATH through which faults are injected and cleared while
 the simulator runs (JSON lines, see :mod:`sim.control`; the daemon's ``sim.control_socket``):
 how a fault lands exactly at a gait step. It is listening before the tty path is printed.
@@ -222,8 +223,7 @@ class _PtyServer:
         if self.report is not None and self.robot.elapsed_s != self._reported_s:
             self._reported_s = self.robot.elapsed_s
             x_mm = self.robot.true_position_mm
-            hot = self.robot.cut_out_ids()
-            extra = f', "cut_out": {hot}' if hot else ""  # over-temperature cut-outs in force
+            extra = "".join(f', "{k}": {ids}' for k, ids in self.robot.faults_showing().items())
             self.report.write(f'{{"t_s": {self._reported_s:.6f}, "x_mm": {x_mm:.4f}{extra}}}\n')
             self.report.flush()
 

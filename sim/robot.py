@@ -129,6 +129,8 @@ class ServoState:
 
 #: Requests up to this size are remembered by their bytes (see SimRobot._frame).
 _CACHED_PACKET_BYTES = 32
+#: A stuck servo shows (``faults_showing``) once its goal is this far from where it sticks.
+STUCK_AWAY_DEG = 1.0
 _DECODE_CACHE_SIZE = 4096
 _OFF = TorqueMode.OFF
 _SPECIAL_FLAGS = int(CommandFlag.WRITE_FLASH | CommandFlag.REBOOT | CommandFlag.FACTORY_RESET)
@@ -319,10 +321,21 @@ class SimRobot:
             raise KeyError(f"no servo with ID {servo_id}")
         return found[0]
 
-    def cut_out_ids(self) -> list[int]:
-        """The servos whose over-temperature cut-out has switched their torque off just now."""
+    def faults_showing(self) -> dict[str, list[int]]:
+        """Servos whose fault shows on the line just now (what a host could see at best):
+        ``cut_out``, over-temperature cut-out in force (torque off, the 0x80 flag);
+        ``stuck_away``, stuck and commanded more than STUCK_AWAY_DEG away from where they
+        stick (a stuck servo asked to stay looks like a healthy one). Only non-empty lists."""
         with self._lock:
-            return [s.servo_id for s in self.servos if s.thermal_error]
+            shown = {
+                "cut_out": [s.servo_id for s in self.servos if s.thermal_error],
+                "stuck_away": [
+                    s.servo_id
+                    for s in self.servos
+                    if s.stuck and abs(s.goal_deg - s.position_deg) > STUCK_AWAY_DEG
+                ],
+            }
+        return {name: ids for name, ids in shown.items() if ids}
 
     def servo_states(self) -> list[ServoState]:
         """A snapshot of every servo, segment by segment."""

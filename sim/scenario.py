@@ -56,10 +56,13 @@ for a step fault also the daemon's ``state`` of it and ``sim_at_s``, the simulat
 it went in (a whole number of periods: the goal packets so far, plus one for the torque-on write
 before the first cycle, which moves that clock too). Detection latencies count from the onset of
 the fault on the segment named (``latency_steps``: the steps that ended after it, up to the
-verdict); an overheating servo's detection also from its cut-out, the cycle in which the
-simulator's report first shows its torque switched off at its temperature limit
-(``cut_out_cycle``, ``latency_from_cut_out_cycles``). The segments a fault took effect on are the
-ones a detection may name without being a false positive.
+verdict). Some faults cannot be seen from their onset: an overheating servo fails when it cuts
+out at its temperature limit, and a stuck servo that is not asked to move holds still like a
+healthy one. For those two, ``shown_cycle`` is the first cycle from the onset in which the
+simulator's report shows the fault on the line (``"cut_out"``; ``"stuck_away"``, a stuck servo
+commanded away from where it sticks) and ``latency_from_shown_cycles`` counts from it; the
+``detect_cycles_max`` expectation uses it where it is known. The segments a fault took effect on
+are the ones a detection may name without being a false positive.
 """
 
 from __future__ import annotations
@@ -241,6 +244,13 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 stderr=subprocess.STDOUT,
             )
             wait_for_daemon(socket_path, daemon, STARTUP_S)
+            # its socket answers before its first cycle: wait for that cycle, after which its
+            # clock stands until the walk, so the walk begins on cycle 1 however fast this is
+            started = time.monotonic()
+            while request_sync(socket_path, "status")["result"]["loop"]["cycles"] < 1:
+                if time.monotonic() - started > STARTUP_S:
+                    raise RuntimeError("wormd ran no control cycle")
+                time.sleep(0.01)
             for args in step_faults:
                 reply = request_sync(socket_path, "fault", args)
                 if not reply.get("ok"):
@@ -333,23 +343,27 @@ def summarise(
         # a step fault starts as a step begins, in the cycle the step before it ended: that
         # step is not one the detection took
         at_boundary = bool(own) and min(own)[1]
-        # an overheating servo: its own cut-out, as the simulator reported it (the reads of
+        # when the fault first showed on the line, as the simulator reported it (the reads of
         # daemon cycle c see the simulator at (c + 1) periods: the torque-on write counts too)
-        cut_out_s = next(
+        shows = SHOWS.get(failure["kind"])
+        servos = set(failure.get("servos") or ())
+        shown_s = next(
             (
                 p["t_s"]
                 for p in positions
-                if set(p.get("cut_out", ())) & set(failure.get("servos") or ())
+                if shows is not None
+                and (onset is None or p["t_s"] >= onset - 1e-9)
+                and servos & set(p.get(shows, ()))
             ),
             None,
         )
-        cut_out_cycle = None if cut_out_s is None else round(cut_out_s / period) - 1
+        shown_cycle = None if shown_s is None else round(shown_s / period) - 1
         detections.append(
             {
-                "cut_out_cycle": cut_out_cycle,
-                "latency_from_cut_out_cycles": None
-                if cut_out_cycle is None
-                else failure["cycle"] - cut_out_cycle,
+                "shown_cycle": shown_cycle,
+                "latency_from_shown_cycles": None
+                if shown_cycle is None
+                else failure["cycle"] - shown_cycle,
                 "segment": failure["segment"],
                 "kind": failure["kind"],
                 "reason": failure["reason"],
@@ -457,6 +471,11 @@ def summarise(
     return result
 
 
+#: Failure kinds (``controller.health``) timed also from when the fault showed: the key of the
+#: simulator's report that says so (see ``SimRobot.faults_showing``).
+SHOWS = {"overheated": "cut_out", "stuck": "stuck_away"}
+
+
 def step_fault_records(
     faults: Sequence[dict[str, Any]], final: dict[str, Any]
 ) -> list[dict[str, Any] | None]:
@@ -513,14 +532,19 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
         failed.append(
             f"detected segments {result['segments_named']}, expected {expect['detected_segments']}"
         )
-    for key, field in (
-        ("detect_cycles_max", "latency_cycles"),
-        ("detect_steps_max", "latency_steps"),
-    ):
-        if key in expect and detections:
-            worst = max(d[field] or 0 for d in detections)
-            if worst > expect[key]:
-                failed.append(f"{field} {worst} > {expect[key]}")
+    if "detect_cycles_max" in expect:
+        for d in detections:  # from when the fault showed, where that is known
+            field = (
+                "latency_cycles"
+                if d["latency_from_shown_cycles"] is None
+                else "latency_from_shown_cycles"
+            )
+            if (d[field] or 0) > expect["detect_cycles_max"]:
+                failed.append(f"{field} {d[field]} > {expect['detect_cycles_max']}")
+    if "detect_steps_max" in expect and detections:
+        worst = max(d["latency_steps"] or 0 for d in detections)
+        if worst > expect["detect_steps_max"]:
+            failed.append(f"latency_steps {worst} > {expect['detect_steps_max']}")
     if "resume_s_max" in expect and (
         result["resume_s"] is None or result["resume_s"] > expect["resume_s_max"]
     ):

@@ -126,14 +126,17 @@ def test_step_and_timed_faults_are_summarised_from_their_onsets():
     assert result["failed_expectations"] == ["faults[2] (dead at step 90) never took effect"]
 
 
-def test_an_overheating_servo_is_timed_from_its_cut_out_as_well_as_from_the_heat():
+def test_faults_that_show_late_are_timed_from_when_they_show_as_well_as_from_the_onset():
     period = 0.05
     loaded = {
         "name": "x",
         "segments": 6,
         "duration_s": 10.0,
-        "expect": {"detected_segments": [2]},
-        "faults": [{"kind": "overheating", "servo": 10, "heat_w": 400.0, "at_s": 1.0}],
+        "expect": {"detected_segments": [2, 4], "detect_cycles_max": 3},
+        "faults": [
+            {"kind": "overheating", "servo": 10, "heat_w": 400.0, "at_s": 1.0},
+            {"kind": "stuck", "servo": 18, "at_s": 7.0},
+        ],
     }
     final = {
         "state": "holding",
@@ -141,19 +144,32 @@ def test_an_overheating_servo_is_timed_from_its_cut_out_as_well_as_from_the_heat
         "failures": [
             {"segment": 2, "servos": [10], "kind": "overheated", "reason": "r", "cycle": 121,
              "step": 9},
+            {"segment": 4, "servos": [18], "kind": "stuck", "reason": "r", "cycle": 150,
+             "step": 11},
         ],
     }  # fmt: skip
-    # the simulator's report shows servo 10 cut out from 6.0 s: 120 periods, which the reads of
-    # daemon cycle 119 see (the torque-on write moved that clock one period before cycle 0); a
-    # hot servo of another segment is not this detection's
+
+    # servo 10 cut out from 6.0 s: 120 periods, which the reads of daemon cycle 119 see (the
+    # torque-on write moved that clock one period before cycle 0); servo 18 stuck from 7.0 s but
+    # commanded away only from 7.3 s (it was stuck_away once before its onset: that does not
+    # count); a hot servo of another segment is not these detections'
+    def shown(i: int) -> dict[str, list[int]]:
+        return {
+            "cut_out": [10] if i >= 120 else [3] if i >= 60 else [],
+            "stuck_away": [18] if i >= 146 or i == 100 else [],
+        }
+
     positions = [
-        {"t_s": i * period, "x_mm": i * 1.0}
-        | ({"cut_out": [10]} if i >= 120 else {"cut_out": [3]} if i >= 60 else {})
+        {"t_s": i * period, "x_mm": i * 1.0} | {k: v for k, v in shown(i).items() if v}
         for i in range(201)
     ]
-    (detection,) = scenario.summarise(loaded, final, positions, period, 0)["detections"]
-    assert detection["cut_out_cycle"] == 119 and detection["latency_from_cut_out_cycles"] == 2
-    assert detection["latency_cycles"] == 101 and detection["latency_s"] == pytest.approx(5.05)
+    result = scenario.summarise(loaded, final, positions, period, 0)
+    hot, stuck = result["detections"]
+    assert hot["shown_cycle"] == 119 and hot["latency_from_shown_cycles"] == 2
+    assert hot["latency_cycles"] == 101 and hot["latency_s"] == pytest.approx(5.05)
+    assert stuck["shown_cycle"] == 145 and stuck["latency_from_shown_cycles"] == 5
+    assert stuck["latency_cycles"] == 10
+    assert result["failed_expectations"] == ["latency_from_shown_cycles 5 > 3"]
 
 
 @pytest.mark.parametrize(
@@ -190,7 +206,9 @@ def test_a_bad_scenario_names_its_key(tmp_path):
 
 def test_expectations_are_checked():
     result = {
-        "detections": [{"latency_cycles": 5, "latency_steps": 1}],
+        "detections": [
+            {"latency_cycles": 5, "latency_from_shown_cycles": None, "latency_steps": 1}
+        ],
         "segments_named": [3],
         "resume_s": 12.0,
         "speed_after_mm_per_s": 4.0,

@@ -172,7 +172,9 @@ def test_stuck_servo_stays_put_and_loads_up_when_commanded_away():
     torque_on(robot)
     robot.inject(Fault(FaultKind.STUCK, servo=5))
     before = present(robot, 5)
+    assert robot.faults_showing() == {}  # stuck, but asked to stay where it is: it looks healthy
     drive(robot, clock, {1: 40.0}, 0.5)
+    assert robot.faults_showing() == {"stuck_away": [5]}
     after = present(robot, 5)
     assert after.position_deg == before.position_deg == 0.0
     assert before.current_ma == robot.params.servo.idle_current_ma
@@ -272,6 +274,7 @@ def test_overheating_raises_the_alarm_then_cuts_out():
         if reply.flags & p.ReplyFlag.TEMPERATURE_ERROR:
             break
     assert seen == [0x00, 0x20, 0xA0]
+    assert robot.faults_showing() == {"cut_out": [2]}
     fields = p.decode_reply(robot.handle(p.read_block(2, p.ReplySelect.RAM))).fields()
     assert fields["torque_enable"] == p.TorqueMode.OFF
     assert fields["present_temperature"] >= 80
