@@ -494,6 +494,12 @@ class Runtime:
             if lockstep and not self._clock_released.is_set():
                 await self._hold_clock()
                 next_s = loop.time()
+            refining = self._refine_task
+            if lockstep and refining is not None and not refining.done():
+                # the shared clock waits for the tables (a few ms): refinement then starts at
+                # the same step however fast the machine reads a file
+                await asyncio.wait({refining})
+                next_s = loop.time()
 
     def now_s(self) -> float:
         """The runtime's time: the event loop's clock, or in lockstep the cycles times the period

@@ -1,4 +1,6 @@
-# three-fail: shipped scenario (see sim/scenario.py for the format)
+# three-fail: shipped scenario (see sim/scenario.py for the format). The later faults come at
+# gait steps: after a relearning, a time on the shared clock would land at a step that depends
+# on how long the learning took on this machine (the clock runs on meanwhile).
 name: three-fail
 seed: 0
 segments: 6
@@ -9,10 +11,10 @@ faults:
   at_s: 5.0
 - kind: dead
   segment: 3
-  at_s: 60.0
+  at_step: 60
 - kind: dead
   segment: 4
-  at_s: 120.0
+  at_step: 110
 expect:
   detected_segments:
   - 1

@@ -1,4 +1,6 @@
-# two-fail: shipped scenario (see sim/scenario.py for the format)
+# two-fail: shipped scenario (see sim/scenario.py for the format). The second fault comes at a
+# gait step: after a relearning, a time on the shared clock would land at a step that depends on
+# how long the learning took on this machine (the clock runs on meanwhile).
 name: two-fail
 seed: 0
 segments: 6
@@ -9,7 +11,7 @@ faults:
   at_s: 5.0
 - kind: dead
   segment: 4
-  at_s: 60.0
+  at_step: 60
 expect:
   detected_segments:
   - 2

@@ -39,7 +39,12 @@ A scenario::
 A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``:
 N counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first step), at most one
 of the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from
-its onset, or to the end without it. Time faults go to the simulator in its fault file
+its onset, or to the end without it. A run lasts ``duration_s``, and longer if need be: until
+every fault has come to pass and been walked with for a while, and after the last resume long
+enough to measure the speed after (``SETTLE_S`` + ``AFTER_S``). A fault after a relearning is
+best given at a step: the shared clock runs on at the machine's pace while a gait is learned, so
+a time there lands at a step that depends on the machine. Time faults go to the simulator in its
+fault file
 (``--faults``); it starts and clears them itself on its clock. Step faults: the simulator cannot
 see gait steps, and the harness injecting when its ``status`` polls show the step would land a
 step or two late, by how fast the machine is. So the simulator serves a control socket
@@ -118,6 +123,8 @@ SETTLE_S = 2.0
 AFTER_S = 8.0
 #: The speed at the end of a run (``speed_end_mm_per_s``) is measured over this last stretch.
 END_S = 20.0
+#: A step fault whose step has not come is waited for this much longer than the run would last.
+STEP_WAIT_S = 120.0
 STARTUP_S = 30.0
 
 
@@ -272,6 +279,14 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
                 )
                 if resumes:  # walk on long enough to measure the speed after
                     end = max(end, resumes[-1]["at_s"] + SETTLE_S + AFTER_S)
+                # and every step fault, while the robot can still walk to its step
+                records = status.get("step_faults") or []
+                for record in records:
+                    if record.get("cycle") is not None:
+                        end = max(end, record["cycle"] * period + SETTLE_S + AFTER_S)
+                waiting = any(f["state"] == "pending" for f in records)
+                if waiting and status["state"] != "immobile" and virtual < end + STEP_WAIT_S:
+                    end = virtual + 1.0
                 if virtual >= end and status["state"] != "relearning":
                     break
                 time.sleep(POLL_S)
