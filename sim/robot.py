@@ -50,6 +50,7 @@ from controller.protocol import (
     BROADCAST_ID,
     MAX_SERVO_ID,
     MIN_SERVO_ID,
+    REGISTER,
     CommandFlag,
     CommandPacket,
     FrameError,
@@ -129,6 +130,9 @@ class ServoState:
 
 #: Requests up to this size are remembered by their bytes (see SimRobot._frame).
 _CACHED_PACKET_BYTES = 32
+#: In lockstep the clock advances at each long write of goal positions: a control cycle's start
+#: (other long writes, torque on or off, come between cycles and take no time of their own).
+_GOAL_ADDRESS = REGISTER["goal_position"].address
 #: A stuck servo shows (``faults_showing``) once its goal is this far from where it sticks.
 STUCK_AWAY_DEG = 1.0
 _DECODE_CACHE_SIZE = 4096
@@ -146,8 +150,9 @@ class SimRobot:
     ``calibration`` maps segment angles to the servos of every segment (default: the sim's own,
     :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation;
     a fault with a ``duration_s`` clears itself that long after it took effect, on this clock.
-    ``lockstep_s``: the clock is a :class:`ManualClock` that every long packet (the host's goal
-    write, which starts each control cycle) advances by that period, so the robot's time is the
+    ``lockstep_s``: the clock is a :class:`ManualClock` that every long write of goal positions
+    (the host's goal write, which starts each control cycle) advances by that period; other long
+    writes (torque on or off) do not. So the robot's time is the
     host's cycle count times its period, however fast either side runs: the clock a daemon in
     lockstep mode shares with it.
 
@@ -720,7 +725,11 @@ class SimRobot:
                         servo.note_bad_packet()
                 continue
             if isinstance(item, LongPacket):
-                if self.lockstep_s is not None and isinstance(self.clock, ManualClock):
+                if (
+                    self.lockstep_s is not None
+                    and isinstance(self.clock, ManualClock)
+                    and item.address == _GOAL_ADDRESS
+                ):
                     # a control cycle begins: the previous one's goals acted for one period
                     self.clock.advance(self.lockstep_s)
                     now = self.clock.now()

@@ -58,8 +58,9 @@ records that cycle; it equals an entry of ``step_end_cycles``, the end of the st
 The result's ``faults`` lists every fault with its resolved onset (``onset_cycle``,
 ``onset_s``, ``until_s``; a step fault whose step never came has none, and that fails the run),
 for a step fault also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when
-it went in (a whole number of periods: the goal packets so far, plus one for the torque-on write
-before the first cycle, which moves that clock too). Detection latencies count from the onset of
+it went in (a whole number of periods: the goal packets so far, one per cycle, so the onset
+cycle itself; other long writes, torque on or off, do not move that clock). Detection latencies
+count from the onset of
 the fault on the segment named (``latency_steps``: the steps that ended after it, up to the
 verdict). Some faults cannot be seen from their onset: an overheating servo fails when it cuts
 out at its temperature limit, and a stuck servo that is not asked to move holds still like a
@@ -359,7 +360,7 @@ def summarise(
         # step is not one the detection took
         at_boundary = bool(own) and min(own)[1]
         # when the fault first showed on the line, as the simulator reported it (the reads of
-        # daemon cycle c see the simulator at (c + 1) periods: the torque-on write counts too)
+        # daemon cycle c see the simulator at c periods, one per goal packet)
         shows = SHOWS.get(failure["kind"])
         servos = set(failure.get("servos") or ())
         shown_s = next(
@@ -372,7 +373,7 @@ def summarise(
             ),
             None,
         )
-        shown_cycle = None if shown_s is None else round(shown_s / period) - 1
+        shown_cycle = None if shown_s is None else round(shown_s / period)
         detections.append(
             {
                 "shown_cycle": shown_cycle,

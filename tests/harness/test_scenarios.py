@@ -80,8 +80,8 @@ def test_a_fault_at_a_gait_step_starts_in_the_cycle_that_step_begins(workdir):
     assert fault["onset_s"] == pytest.approx(fault["onset_cycle"] * period)
     # the daemon handed it over between two goal packets, in the cycle step 10 began: the
     # simulator's lockstep clock read a whole number of periods, one per goal packet since the
-    # start plus one for the torque-on write before the first cycle
-    assert fault["sim_at_s"] / period == pytest.approx(fault["onset_cycle"] + 1, abs=1e-6)
+    # start (the torque-on write before the first cycle does not move it)
+    assert fault["sim_at_s"] / period == pytest.approx(fault["onset_cycle"], abs=1e-6)
     (detection,) = result["detections"]
     assert detection["segment"] == 2 and 0 <= detection["latency_cycles"] <= 3
     assert detection["step"] == 10 and detection["latency_steps"] == 0
@@ -149,8 +149,8 @@ def test_faults_that_show_late_are_timed_from_when_they_show_as_well_as_from_the
         ],
     }  # fmt: skip
 
-    # servo 10 cut out from 6.0 s: 120 periods, which the reads of daemon cycle 119 see (the
-    # torque-on write moved that clock one period before cycle 0); servo 18 stuck from 7.0 s but
+    # servo 10 cut out from 6.0 s: 120 periods, which the reads of daemon cycle 120 see (one
+    # period per goal packet); servo 18 stuck from 7.0 s but
     # commanded away only from 7.3 s (it was stuck_away once before its onset: that does not
     # count); a hot servo of another segment is not these detections'
     def shown(i: int) -> dict[str, list[int]]:
@@ -165,11 +165,11 @@ def test_faults_that_show_late_are_timed_from_when_they_show_as_well_as_from_the
     ]
     result = scenario.summarise(loaded, final, positions, period, 0)
     hot, stuck = result["detections"]
-    assert hot["shown_cycle"] == 119 and hot["latency_from_shown_cycles"] == 2
+    assert hot["shown_cycle"] == 120 and hot["latency_from_shown_cycles"] == 1
     assert hot["latency_cycles"] == 101 and hot["latency_s"] == pytest.approx(5.05)
-    assert stuck["shown_cycle"] == 145 and stuck["latency_from_shown_cycles"] == 5
+    assert stuck["shown_cycle"] == 146 and stuck["latency_from_shown_cycles"] == 4
     assert stuck["latency_cycles"] == 10
-    assert result["failed_expectations"] == ["latency_from_shown_cycles 5 > 3"]
+    assert result["failed_expectations"] == ["latency_from_shown_cycles 4 > 3"]
 
 
 @pytest.mark.parametrize(

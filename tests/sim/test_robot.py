@@ -311,3 +311,17 @@ def test_constructor_checks():
     custom = SimRobot(RobotParams(n_segments=1), servo_ids=[[11, 12, 13, 14]])
     assert custom.servo(13).servo_id == 13
     assert math.isclose(custom.elapsed_s, 0.0)
+
+
+def test_in_lockstep_only_a_goal_write_moves_the_clock():
+    # one period per control cycle, whatever else the host writes between cycles (torque on at
+    # start, off for a failed segment): the host's cycle count times its period is this time
+    robot = SimRobot(RobotParams(n_segments=2), lockstep_s=0.05)
+    robot.handle(p.write_register(p.BROADCAST_ID, "torque_enable", p.TorqueMode.ON))
+    robot.handle(p.long_write(p.REGISTER["torque_enable"].address, {1: b"\x01", 2: b"\x01"}))
+    assert robot.elapsed_s == 0.0
+    for cycle in range(1, 4):
+        robot.handle(p.goal_positions({1: 10.0 * cycle, 2: -10.0 * cycle}))
+        assert robot.elapsed_s == pytest.approx(0.05 * cycle)
+    robot.handle(p.long_write(p.REGISTER["torque_enable"].address, {1: b"\x00"}))
+    assert robot.elapsed_s == pytest.approx(0.15)
