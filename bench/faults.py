@@ -22,12 +22,22 @@ JSON object on stdout (a line per scenario on stderr). Each scenario runs ``worm
 * ``refinement``: for the ``refine-*`` scenarios (the onboard model says 250 mm, the pipe is
   narrower or wider), the true speed right after resuming and over the last 20 s, and the gait
   switches, trials and exploring excursions of the online refinement;
-* ``scenarios``: every per-scenario result.
+* ``phase_sweep``: a detection's latency depends on where in the gait the fault comes (a stuck
+  servo that is holding still, a broken link in a segment that does not press this step, look
+  healthy). So each one-fault detection scenario of a dead, stuck, broken-link or weak servo is
+  run again with its fault 1 .. ``--sweep``-1 control cycles later (default 10: the two steps of
+  the six-segment gait), walked only until the verdict and a little beyond (no relearning); the
+  ``detect_*`` figures above are the worst over these runs too, and ``phase_sweep`` lists each
+  scenario's latencies by offset (``cycles``, or ``steps`` for broken links and weak servos).
+  Overheating is left out: it fails on the cut-out flag, the first reply that carries it;
+* ``scenarios``: every per-scenario result (the phase-sweep runs only in ``phase_sweep``).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import itertools
 import json
 import shutil
 import sys
@@ -44,6 +54,40 @@ SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 CYCLE_KINDS = ("dead", "stuck", "overheating")
 STEP_KINDS = ("broken-link", "weak")
 HARMLESS = ("noisy-current", "intermittent", "slow", "line-noise", "healthy", "narrower")
+SWEEP_KINDS = ("dead", "stuck", "broken-link", "weak")
+#: A phase-sweep run walks on this long after its fault (the verdicts come within a second).
+SWEEP_AFTER_S = 4.0
+
+
+def sweep_variants(loaded: dict[str, Any], cycles: int) -> list[dict[str, Any]]:
+    """Copies of a one-fault detection scenario with the fault 1 .. cycles-1 periods later, each
+    walked ``SWEEP_AFTER_S`` past its fault without relearning; none for other scenarios."""
+    faults = loaded["faults"]
+    name = loaded["name"]
+    if (
+        len(faults) != 1
+        or "at_s" not in faults[0]
+        or not name.startswith(SWEEP_KINDS)
+        or "-at-step-" in name
+    ):
+        return []
+    period = scenario.period_s(int(loaded["segments"]))
+    variants = []
+    for k in range(1, cycles):
+        at_s = float(faults[0]["at_s"]) + k * period
+        variant = copy.deepcopy(loaded)
+        variant["name"] = f"{name}+{k}"
+        variant["faults"][0]["at_s"] = at_s
+        variant["relearn"] = {"enabled": False}
+        variant["refine"] = {"enabled": False}
+        variant["duration_s"] = at_s + SWEEP_AFTER_S
+        variant["expect"] = {
+            key: value
+            for key, value in loaded["expect"].items()
+            if key in ("detected_segments", "detect_cycles_max", "detect_steps_max")
+        }
+        variants.append(variant)
+    return variants
 
 
 def log(message: str) -> None:
@@ -62,12 +106,22 @@ def best_baseline_k5(segments: int, working: list[int]) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0] if __doc__ else None)
     parser.add_argument("--only", help="comma-separated scenario names (default: all)")
+    parser.add_argument(
+        "--sweep",
+        type=int,
+        default=10,
+        metavar="N",
+        help="run each detection scenario with its fault 1..N-1 cycles later too (1: not)",
+    )
     args = parser.parse_args(argv)
+    if args.sweep < 1:
+        parser.error(f"--sweep must be at least 1, got {args.sweep}")
     files = sorted(SCENARIOS.glob("*.yaml"))
     if args.only:
         wanted = set(args.only.split(","))
         files = [f for f in files if f.stem in wanted]
     results: dict[str, dict[str, Any]] = {}
+    sweeps: dict[str, dict[str, Any]] = {}
     for path in files:
         loaded = scenario.load_scenario_file(path)
         workdir = Path(tempfile.mkdtemp(prefix="bf", dir="/tmp"))
@@ -81,12 +135,22 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(workdir, ignore_errors=True)
         result = results[loaded["name"]]
         log(f"{loaded['name']}: {'ok' if result['passed'] else result['failed_expectations']}")
+        for variant in sweep_variants(loaded, args.sweep):
+            workdir = Path(tempfile.mkdtemp(prefix="bf", dir="/tmp"))
+            try:
+                sweeps[variant["name"]] = scenario.run_scenario(variant, workdir, workdir / "state")
+            finally:
+                shutil.rmtree(workdir, ignore_errors=True)
+            swept = sweeps[variant["name"]]
+            if not swept["passed"]:
+                log(f"{variant['name']}: {swept['failed_expectations']}")
     report: dict[str, Any] = {}
+    judged = results | sweeps  # the detection figures take the phase sweep in
 
     def detections(prefixes: tuple[str, ...]) -> list[dict[str, Any]]:
         return [
             d
-            for name, r in results.items()
+            for name, r in judged.items()
             if name.startswith(prefixes)
             for d in r["detections"][:1]
         ]
@@ -108,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     heat = [d["latency_s"] for d in detections(("overheating",)) if d["latency_s"] is not None]
     report["overheat_detect_s_max"] = max(heat) if heat else None
     report["misattributed"] = sum(
-        r["false_positives"] for n, r in results.items() if not n.startswith(HARMLESS)
+        r["false_positives"] for n, r in judged.items() if not n.startswith(HARMLESS)
     )
     report["false_positives"] = sum(
         len(r["detections"]) for n, r in results.items() if n.startswith(HARMLESS)
@@ -145,9 +209,42 @@ def main(argv: list[str] | None = None) -> int:
     }
     report["scenarios_passed"] = sum(r["passed"] for r in results.values())
     report["scenarios_run"] = len(results)
+    report["phase_sweep_passed"] = sum(r["passed"] for r in sweeps.values())
+    report["phase_sweep_run"] = len(sweeps)
+    report["phase_sweep"] = phase_sweep(results, sweeps)
     report["scenarios"] = results
     print(json.dumps(report))
     return 0
+
+
+def phase_sweep(
+    results: dict[str, dict[str, Any]], sweeps: dict[str, dict[str, Any]]
+) -> dict[str, dict[str, list[int | None]]]:
+    """Per swept scenario, its first detection's latency at offsets 0, 1, ... (None: none)."""
+    table: dict[str, dict[str, list[int | None]]] = {}
+    for name, result in results.items():
+        later = list(
+            itertools.takewhile(bool, (sweeps.get(f"{name}+{k}") for k in itertools.count(1)))
+        )
+        if not later:
+            continue
+        runs = [result, *later]
+        firsts = [r["detections"][0] if r["detections"] else None for r in runs]
+        if name.startswith(STEP_KINDS):
+            table[name] = {"steps": [d and d["latency_steps"] for d in firsts]}
+        else:
+            table[name] = {
+                "cycles": [
+                    d
+                    and (
+                        d["latency_cycles"]
+                        if d["latency_from_shown_cycles"] is None
+                        else d["latency_from_shown_cycles"]
+                    )
+                    for d in firsts
+                ]
+            }
+    return table
 
 
 if __name__ == "__main__":

@@ -184,7 +184,8 @@ def _check_fault(path: Path, i: int, fault: object) -> None:
         raise ConfigError(f"{path}: {exc}") from None
 
 
-def _period_s(segments: int) -> float:
+def period_s(segments: int) -> float:
+    """The control period (s) of a robot of ``segments`` segments by default: its run's clock."""
     from controller.config import config_from_mapping, control_period_s  # noqa: PLC0415
 
     return control_period_s(config_from_mapping({"robot": {"segments": segments}}))
@@ -196,7 +197,7 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
 
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
-    period = _period_s(segments)
+    period = period_s(segments)
     faults = []  # to the simulator: those at a time
     step_faults = []  # to the daemon, which forwards them at their step (see the docstring)
     for fault in scenario["faults"]:
