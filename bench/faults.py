@@ -223,9 +223,12 @@ def phase_sweep(
     """Per swept scenario, its first detection's latency at offsets 0, 1, ... (None: none)."""
     table: dict[str, dict[str, list[int | None]]] = {}
     for name, result in results.items():
-        later = list(
-            itertools.takewhile(bool, (sweeps.get(f"{name}+{k}") for k in itertools.count(1)))
-        )
+        later: list[dict[str, Any]] = []
+        for k in itertools.count(1):
+            swept = sweeps.get(f"{name}+{k}")
+            if swept is None:
+                break
+            later.append(swept)
         if not later:
             continue
         runs = [result, *later]
