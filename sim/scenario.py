@@ -36,40 +36,37 @@ A scenario::
       false_positives_max: 0
       speed_mm_per_s_min: 50      # over the whole run (a harmless fault)
 
-A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``:
-N counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first step), at most one
-of the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from
-its onset, or to the end without it. A run lasts ``duration_s``, and longer if need be: until
-every fault has come to pass and been walked with for a while, and after the last resume long
-enough to measure the speed after (``SETTLE_S`` + ``AFTER_S``). A fault after a relearning is
-best given at a step: the shared clock runs on at the machine's pace while a gait is learned, so
-a time there lands at a step that depends on the machine. Time faults go to the simulator in its
-fault file
+A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``: N
+counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first step), at most one of
+the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from its
+onset, or to the end without it. A run lasts ``duration_s``, and longer if need be: until every
+fault has come to pass and been walked with for a while, and after the last resume long enough to
+measure the speed after (``SETTLE_S`` + ``AFTER_S``). A fault after a relearning is best given at a
+step: the shared clock runs on at the machine's pace while a gait is learned, so a time there lands
+at a step that depends on the machine. Time faults go to the simulator in its fault file
 (``--faults``); it starts and clears them itself on its clock. Step faults: the simulator cannot
-see gait steps, and the harness injecting when its ``status`` polls show the step would land a
-step or two late, by how fast the machine is. So the simulator serves a control socket
-(``--control``, :mod:`sim.control`), the daemon is told of it (``sim.control_socket``), and the
-harness gives the daemon the step faults with ``fault`` (``at_step``) before ``walk``: the daemon
-forwards each one in the cycle in which that step begins and waits for the simulator's
-acknowledgement before its next goal packet, which is what moves the lockstep clock, so the
-fault starts at exactly the cycle that step began, on any machine (``status`` ``step_faults``
-records that cycle; it equals an entry of ``step_end_cycles``, the end of the step before).
+see gait steps, and the harness injecting when its ``status`` polls show the step would land a step
+or two late, by how fast the machine is. So the simulator serves a control socket (``--control``,
+:mod:`sim.control`), the daemon is told of it (``sim.control_socket``), and the harness gives the
+daemon the step faults with ``fault`` (``at_step``) before ``walk``: the daemon forwards each one
+in the cycle in which that step begins and waits for the simulator's acknowledgement before its
+next goal packet, which is what moves the lockstep clock, so the fault starts at exactly the cycle
+that step began, on any machine (``status`` ``step_faults`` records that cycle; it equals an entry
+of ``step_end_cycles``, the end of the step before).
 
-The result's ``faults`` lists every fault with its resolved onset (``onset_cycle``,
-``onset_s``, ``until_s``; a step fault whose step never came has none, and that fails the run),
-for a step fault also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when
-it went in (a whole number of periods: the goal packets so far, one per cycle, so the onset
-cycle itself; other long writes, torque on or off, do not move that clock). Detection latencies
-count from the onset of
-the fault on the segment named (``latency_steps``: the steps that ended after it, up to the
-verdict). Some faults cannot be seen from their onset: an overheating servo fails when it cuts
-out at its temperature limit, and a stuck servo that is not asked to move holds still like a
-healthy one. For those two, ``shown_cycle`` is the first cycle from the onset in which the
-simulator's report shows the fault on the line (``"cut_out"``; ``"stuck_away"``, a stuck servo
-commanded away from where it sticks) and ``latency_from_shown_cycles`` counts from it; the
-``detect_cycles_max`` expectation uses it where it is known. The segments a fault took effect on
-are the ones a detection may name without being a false positive.
-"""
+The result's ``faults`` lists every fault with its resolved onset (``onset_cycle``, ``onset_s``,
+``until_s``; a step fault whose step never came has none, and that fails the run), for a step fault
+also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when it went in (a whole
+number of periods: the goal packets so far, one per cycle, so the onset cycle itself; other long
+writes, torque on or off, do not move that clock). Detection latencies count from the onset of the
+fault on the segment named (``latency_steps``: the steps that ended after it, up to the verdict).
+Some faults cannot be seen from their onset: an overheating servo fails when it cuts out at its
+temperature limit, and a stuck servo that is not asked to move holds still like a healthy one. For
+those two, ``shown_cycle`` is the first cycle from the onset in which the simulator's report shows
+the fault on the line (``"cut_out"``; ``"stuck_away"``, a stuck servo commanded away from where it
+sticks) and ``latency_from_shown_cycles`` counts from it; the ``detect_cycles_max`` expectation
+uses it where it is known. The segments a fault took effect on are the ones a detection may name
+without being a false positive."""
 
 from __future__ import annotations
 
