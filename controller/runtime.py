@@ -597,7 +597,11 @@ class Runtime:
             False
         ] * self.n_segments
         commanded = self.goal_angles if self.torque_on else None
-        self._pending_failures += health.end_cycle(self.segments, commanded, pressing, now_s)
+        # a failure's at_s: seconds since the daemon started, like every time in status
+        since_start_s = now_s - self._started_s
+        self._pending_failures += health.end_cycle(
+            self.segments, commanded, pressing, since_start_s
+        )
         self._advance(now_s, angles, grips)
         if self._step_faults_due:  # a step began that faults wait for: they go in before its goals
             await self._forward_step_faults()
@@ -778,7 +782,7 @@ class Runtime:
             "gait": name,
             "source": source,
             "working_segments": list(self.working),
-            "at_s": round(self.now_s(), 3),
+            "at_s": round(self.now_s() - self._started_s, 3),
             "cycle": self.health.cycle,
         }
         self.resumes.append(record)
@@ -848,7 +852,7 @@ class Runtime:
         self.gait_name = refiner.gait.name
         self.gaits[refiner.gait.name] = refiner.gait
         self.step_index = 0
-        record = switch | {"at_s": round(now_s, 3), "cycle": self.health.cycle}
+        record = switch | {"at_s": round(now_s - self._started_s, 3), "cycle": self.health.cycle}
         self.refinements.append(record)
         log.warning("gait_refined", **{k: v for k, v in record.items() if k != "steps_deg"})
         if self.settings.refine.save:

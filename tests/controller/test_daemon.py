@@ -398,6 +398,7 @@ async def test_a_dead_servo_fails_its_segment_until_cleared(short_dir):
         assert status["working_segments"] == [0, 1, 3, 4, 5]
         (failure,) = status["failures"]
         assert failure["kind"] == "no_reply" and failure["servos"] == [10]
+        assert 0.0 < failure["at_s"] < 30.0  # since the daemon started, not the machine booted
         await call(path, "fault", action="clear")
         await asyncio.sleep(0.3)
         status = await call(path, "status")
@@ -437,6 +438,7 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
         assert status["gait"]["name"] == "learned-01345"
         (resume,) = status["resumes"]
         assert resume["source"] == "learned"
+        assert status["failures"][0]["at_s"] < resume["at_s"] < 120.0  # since the start
         # a short run keeps the fastest of its gait and the reference gaits over segments 0-1,3-5
         assert status["learning"]["mm_per_step"] >= max(
             status["learning"]["candidates_mm_per_step"].values()
