@@ -174,12 +174,14 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
         f"{'bus':34s} {end['bus']['timeouts']} timeouts, {end['bus']['checksum_errors']} "
         "checksum errors"
     )
-    print(f"wormd stopped with exit status {status} (its log: {log_path})")
     ok = status == 0 and distance > 0
     if fault_segment is not None:
         ok = ok and figures.get("speed_after_mm_per_s", 0.0) > 0
-    if ok:
+    if ok and not os.environ.get("WORMD_DEMO_KEEP"):
         shutil.rmtree(workdir, ignore_errors=True)
+        print(f"wormd stopped with exit status {status}")
+    else:  # kept for a look: the daemon's JSON log lines
+        print(f"wormd stopped with exit status {status} (its log, kept: {log_path})")
     return 0 if ok else 1
 
 
