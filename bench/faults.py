@@ -48,6 +48,7 @@ from typing import Any
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from controller.cliutil import positive_int
 from sim import scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
@@ -108,14 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", help="comma-separated scenario names (default: all)")
     parser.add_argument(
         "--sweep",
-        type=int,
+        type=positive_int,
         default=10,
         metavar="N",
         help="run each detection scenario with its fault 1..N-1 cycles later too (1: not)",
     )
     args = parser.parse_args(argv)
-    if args.sweep < 1:
-        parser.error(f"--sweep must be at least 1, got {args.sweep}")
     files = sorted(SCENARIOS.glob("*.yaml"))
     if args.only:
         wanted = set(args.only.split(","))

@@ -120,9 +120,7 @@ class HealthMonitor:
         self.idle_current_ma = servo_spec.idle_current_ma
         self._stiffness = servo_spec.stiffness_nm_per_deg
         self._max_torque_nm = servo_spec.max_torque_nm
-        self._ma_per_nm = (
-            servo_spec.stall_current_ma - servo_spec.idle_current_ma
-        ) / servo_spec.max_torque_nm
+        self._ma_per_nm = servo_spec.ma_per_nm
         self.servo_map = servo_map
         self.settings = settings
         self.max_angle_deg = max_angle_deg

@@ -101,10 +101,8 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
     if warm.policy_path is not None:
         try:
             stored = load(warm.policy_path)
-            if stored.algorithm != "actor-critic-factored" or "value" not in stored.arrays:
-                raise ValueError("it holds a gait, not a factored Actor-Critic's tables")
             return (
-                project_policy(stored.make_mdp(), stored.arrays, mdp),
+                project_policy(stored.make_mdp(), stored.factored_tables(), mdp),
                 f"policy {Path(warm.policy_path).stem}",
                 passed_over,
             )

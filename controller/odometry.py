@@ -35,7 +35,7 @@ class Odometer:
         self.substep_deg = substep_deg
         spec = params.servo
         self._idle_ma = spec.idle_current_ma
-        self._ma_per_nm = (spec.stall_current_ma - spec.idle_current_ma) / spec.max_torque_nm
+        self._ma_per_nm = spec.ma_per_nm
         self._mu = params.course.grip_friction
         self._drag_n = params.course.rolling_drag_n
         self._double_link_mm = 2.0 * params.geometry.link_length_mm

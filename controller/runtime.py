@@ -501,6 +501,11 @@ class Runtime:
                 await asyncio.wait({refining})
                 next_s = loop.time()
 
+    def _since_start_s(self, t_s: float) -> float:
+        """A time of ``now_s``'s clock as ``status`` and telemetry give times: seconds since the
+        daemon started (ms resolution)."""
+        return round(t_s - self._started_s, 3)
+
     def now_s(self) -> float:
         """The runtime's time: the event loop's clock, or in lockstep the cycles times the period
         (the clock the simulator shares)."""
@@ -597,10 +602,9 @@ class Runtime:
             False
         ] * self.n_segments
         commanded = self.goal_angles if self.torque_on else None
-        # a failure's at_s: seconds since the daemon started, like every time in status
-        since_start_s = now_s - self._started_s
+        # a failure's at_s, like every time in status: seconds since the daemon started
         self._pending_failures += health.end_cycle(
-            self.segments, commanded, pressing, since_start_s
+            self.segments, commanded, pressing, self._since_start_s(now_s)
         )
         self._advance(now_s, angles, grips)
         if self._step_faults_due:  # a step began that faults wait for: they go in before its goals
@@ -782,7 +786,7 @@ class Runtime:
             "gait": name,
             "source": source,
             "working_segments": list(self.working),
-            "at_s": round(self.now_s() - self._started_s, 3),
+            "at_s": self._since_start_s(self.now_s()),
             "cycle": self.health.cycle,
         }
         self.resumes.append(record)
@@ -818,15 +822,14 @@ class Runtime:
         from learning.store import load  # noqa: PLC0415 - numpy-heavy, loaded when needed
 
         stored = load(path)
-        if stored.algorithm != "actor-critic-factored" or "value" not in stored.arrays:
-            raise ValueError("the file holds a gait without a factored learner's tables")
+        tables = stored.factored_tables()
         if stored.working != working:
             raise ValueError(f"learned for segments {list(stored.working)}")
         refiner = Refiner(
             self.settings.params,
             working,
             gait,
-            stored.arrays,
+            tables,
             self.settings.refine,
             seed=len(self.resumes),
             references=(two_motion_gait(len(working)), regressive_wave(len(working))),
@@ -852,7 +855,7 @@ class Runtime:
         self.gait_name = refiner.gait.name
         self.gaits[refiner.gait.name] = refiner.gait
         self.step_index = 0
-        record = switch | {"at_s": round(now_s - self._started_s, 3), "cycle": self.health.cycle}
+        record = switch | {"at_s": self._since_start_s(now_s), "cycle": self.health.cycle}
         self.refinements.append(record)
         log.warning("gait_refined", **{k: v for k, v in record.items() if k != "steps_deg"})
         if self.settings.refine.save:
@@ -1558,7 +1561,7 @@ class Runtime:
         return {
             "port": self.bus.transport.name,
             "lost": lost,
-            "lost_since_s": None if since is None else round(since - self._started_s, 3),
+            "lost_since_s": None if since is None else self._since_start_s(since),
             "lost_for_s": None if since is None else round(self.now_s() - since, 3),
             "lost_error": self.bus_lost_error,
             "reconnect_attempts": self.bus_reconnect_attempts if lost else 0,
@@ -1578,7 +1581,7 @@ class Runtime:
     def telemetry(self) -> dict[str, Any]:
         event: dict[str, Any] = {
             "event": "telemetry",
-            "t_s": round(self.now_s() - self._started_s, 3),
+            "t_s": self._since_start_s(self.now_s()),
             "state": self.state.value,
             "step": self.steps_done,
             "gait": self.gait_name,

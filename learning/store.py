@@ -118,6 +118,14 @@ class StoredPolicy:
             _describe(mdp.params, mdp.working, mdp.levels_deg, mdp.rest_deg),
         )
 
+    def factored_tables(self) -> dict[str, AnyArray]:
+        """The factored Actor-Critic's tables (actor ``mean``, critic ``value``, ...) that a warm
+        start or the online refinement continues from; ``ValueError`` if the file has none (a
+        gait alone, or another learner's tables)."""
+        if self.algorithm != "actor-critic-factored" or "value" not in self.arrays:
+            raise ValueError("the file holds a gait without a factored Actor-Critic's tables")
+        return self.arrays
+
     def check_compatible(self, mdp: GaitMDP, source: str = "the policy") -> None:
         """Raise ``PolicyMismatchError`` naming the differences if ``mdp`` is another robot."""
         diffs = self.mismatches(mdp)

@@ -98,6 +98,12 @@ class ServoSpec:
         return self.max_torque_kgfcm * NM_PER_KGFCM
 
     @property
+    def ma_per_nm(self) -> float:
+        """Current drawn per newton metre of load torque: idle to stall over zero to the maximum
+        torque (what the servos' current says of their load, and back)."""
+        return (self.stall_current_ma - self.idle_current_ma) / self.max_torque_nm
+
+    @property
     def speed_deg_per_s(self) -> float:
         """Servo rotation speed limit in degrees per second (60 / 0.17 = 352.94)."""
         return 60.0 / self.speed_s_per_60deg

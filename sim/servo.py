@@ -287,7 +287,7 @@ class SimServo:
         self._speed_limit = spec.speed_deg_per_s
         self._idle_ma = spec.idle_current_ma
         self._moving_extra_ma = spec.moving_current_ma - spec.idle_current_ma
-        self._ma_per_nm = (spec.stall_current_ma - spec.idle_current_ma) / spec.max_torque_nm
+        self._ma_per_nm = spec.ma_per_nm
         self._c_per_ma = a.thermal_resistance_c_per_w * spec.supply_voltage_v * 0.001
         self._ambient_c = a.ambient_c
         self._extra_heat_w = 0.0
