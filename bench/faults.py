@@ -95,13 +95,151 @@ def log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def best_baseline_k5(segments: int, working: list[int]) -> float:
-    from learning.baselines import baselines  # noqa: PLC0415
-    from learning.mdp import GaitMDP  # noqa: PLC0415
-    from sim.params import RobotParams  # noqa: PLC0415
+#: Each figure's target: (the comparison, the bound). A figure that is None (nothing measured
+#: it, or for the detect_* maxima a missed detection) does not meet its target.
+TARGETS: dict[str, tuple[str, float]] = {
+    "detect_cycles_max": ("<=", 3),
+    "detect_steps_max": ("<=", 2),
+    "missed_detections": ("<=", 0),
+    "misattributed": ("<=", 0),
+    "false_positives": ("<=", 0),
+    "resume_s_max_cold": ("<=", 10.0),
+    "resume_s_max_stored": ("<=", 1.0),
+    "learned_fraction_k3": (">=", 0.95),
+    "learned_fraction_k4": (">=", 0.95),
+    "learned_k5_vs_best_baseline": (">=", 1.0),
+    "kept_fraction_k3": (">=", 0.90),
+    "kept_fraction_k4": (">=", 0.90),
+    "kept_k5_vs_best_baseline": (">=", 1.0),
+}
 
-    mdp = GaitMDP(RobotParams(n_segments=segments), tuple(working))
-    return max(b.mm_per_step for b in baselines(mdp))
+
+def first_detection(run: dict[str, Any]) -> dict[str, Any] | None:
+    return run["detections"][0] if run["detections"] else None
+
+
+def cycles_latency(detection: dict[str, Any]) -> int | None:
+    """A dead, stuck or overheating servo's detection latency in cycles, from when the fault
+    showed on the line where that is known (see ``sim.scenario``)."""
+    value = detection[scenario.detection_latency_field(detection)]
+    return None if value is None else int(value)
+
+
+def worst(values: list[float | None], missed: int = 0) -> float | None:
+    """The largest of ``values``; None when one is unknown or a detection was missed (no
+    finite worst case exists then), or when there are none."""
+    if missed or not values or any(v is None for v in values):
+        return None
+    return max(v for v in values if v is not None)
+
+
+def summarise(
+    results: dict[str, dict[str, Any]], sweeps: dict[str, dict[str, Any]]
+) -> dict[str, Any]:
+    """The report from the per-scenario results (``sim.scenario.summarise``) and the phase
+    sweep's: the figures, each target and whether it is met, and the results themselves."""
+    report: dict[str, Any] = {}
+    judged = results | sweeps  # the detection figures take the phase sweep in
+
+    def runs(prefixes: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+        return {name: r for name, r in judged.items() if name.startswith(prefixes)}
+
+    # a fault expected to be found and not named: missed, whatever the latencies of the others
+    missed = [
+        f"{name}: segment {segment}"
+        for name, r in judged.items()
+        for segment in r.get("expected_segments") or []
+        if segment not in r["segments_named"]
+    ]
+    cycle_runs = runs(CYCLE_KINDS)
+    step_runs = runs(STEP_KINDS)
+    cycle_firsts = [first_detection(r) for r in cycle_runs.values()]
+    step_firsts = [first_detection(r) for r in step_runs.values()]
+    cycles: list[float | None] = [cycles_latency(d) for d in cycle_firsts if d is not None]
+    steps: list[float | None] = [d["latency_steps"] for d in step_firsts if d is not None]
+    report["detect_cycles_max"] = worst(cycles, cycle_firsts.count(None))
+    report["detect_cycles_max_of_detected"] = max(
+        (c for c in cycles if c is not None), default=None
+    )
+    stuck = [first_detection(r) for r in runs(("stuck",)).values()]
+    report["stuck_detect_cycles_max_from_onset"] = worst(
+        [d["latency_cycles"] for d in stuck if d is not None], stuck.count(None)
+    )
+    report["detect_steps_max"] = worst(steps, step_firsts.count(None))
+    report["detect_steps_max_of_detected"] = max((s for s in steps if s is not None), default=None)
+    heat = [first_detection(r) for r in runs(("overheating",)).values()]
+    report["overheat_detect_s_max"] = worst(
+        [d["latency_s"] for d in heat if d is not None], heat.count(None)
+    )
+    report["missed_detections"] = len(missed)
+    report["missed"] = missed
+    report["misattributed"] = sum(
+        r["false_positives"] for n, r in judged.items() if not n.startswith(HARMLESS)
+    )
+    report["false_positives"] = sum(
+        len(r["detections"]) for n, r in results.items() if n.startswith(HARMLESS)
+    )
+    cold = [
+        r["resume_s"]
+        for n, r in results.items()
+        if r.get("resume_s") is not None and n != "dead-middle-stored"
+    ]
+    report["resume_s_max_cold"] = max(cold) if cold else None
+    report["resume_s_max_stored"] = results.get("dead-middle-stored", {}).get("resume_s")
+    relearnings = [
+        {"scenario": name, **run}
+        for name, r in results.items()
+        for run in r.get("relearnings") or []
+    ]
+
+    def lowest(k: int, key: str) -> float | None:
+        values = [run[key] for run in relearnings if len(run["working_segments"]) == k]
+        return None if not values or None in values else min(values)
+
+    for who in ("learned", "kept"):
+        report[f"{who}_fraction_k3"] = lowest(3, f"{who}_vs_optimum")
+        report[f"{who}_fraction_k4"] = lowest(4, f"{who}_vs_optimum")
+        report[f"{who}_k5_vs_best_baseline"] = lowest(5, f"{who}_vs_best_reference")
+    beat = sum(run["learner_beat_reference"] for run in relearnings)
+    report["learner_beat_reference"] = f"{beat}/{len(relearnings)}"
+    report["kept_counts"] = {
+        kept: sum(run["kept"] == kept for run in relearnings) for kept in ("learned", "reference")
+    }
+    report["relearnings"] = relearnings
+    refined = {n: r for n, r in results.items() if n.startswith("refine-")}
+    report["refinement"] = {
+        name: {
+            "speed_after_resume_mm_per_s": r["speed_after_mm_per_s"],
+            "speed_end_mm_per_s": r["speed_end_mm_per_s"],
+            "switches": len(r["refinements"]),
+            "trials": (r["refinement"] or {}).get("trials"),
+            "excursions": (r["refinement"] or {}).get("excursions"),
+        }
+        for name, r in refined.items()
+    }
+    report["targets"] = {
+        key: {
+            "target": f"{op} {bound:g}",
+            "value": report[key],
+            "met": meets(report[key], op, bound),
+        }
+        for key, (op, bound) in TARGETS.items()
+    }
+    report["targets_met"] = sum(t["met"] for t in report["targets"].values())
+    report["targets_run"] = len(report["targets"])
+    report["scenarios_passed"] = sum(r["passed"] for r in results.values())
+    report["scenarios_run"] = len(results)
+    report["phase_sweep_passed"] = sum(r["passed"] for r in sweeps.values())
+    report["phase_sweep_run"] = len(sweeps)
+    report["phase_sweep"] = phase_sweep(results, sweeps)
+    report["scenarios"] = results
+    return report
+
+
+def meets(value: float | None, op: str, bound: float) -> bool:
+    if value is None:
+        return False
+    return value <= bound if op == "<=" else value >= bound
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -143,75 +281,7 @@ def main(argv: list[str] | None = None) -> int:
             swept = sweeps[variant["name"]]
             if not swept["passed"]:
                 log(f"{variant['name']}: {swept['failed_expectations']}")
-    report: dict[str, Any] = {}
-    judged = results | sweeps  # the detection figures take the phase sweep in
-
-    def detections(prefixes: tuple[str, ...]) -> list[dict[str, Any]]:
-        return [
-            d
-            for name, r in judged.items()
-            if name.startswith(prefixes)
-            for d in r["detections"][:1]
-        ]
-
-    cycles = [
-        d["latency_cycles"]
-        if d["latency_from_shown_cycles"] is None
-        else d["latency_from_shown_cycles"]
-        for d in detections(CYCLE_KINDS)
-        if d["latency_cycles"] is not None
-    ]
-    steps = [d["latency_steps"] for d in detections(STEP_KINDS) if d["latency_steps"] is not None]
-    report["detect_cycles_max"] = max(cycles) if cycles else None
-    from_onset = [
-        d["latency_cycles"] for d in detections(("stuck",)) if d["latency_cycles"] is not None
-    ]
-    report["stuck_detect_cycles_max_from_onset"] = max(from_onset) if from_onset else None
-    report["detect_steps_max"] = max(steps) if steps else None
-    heat = [d["latency_s"] for d in detections(("overheating",)) if d["latency_s"] is not None]
-    report["overheat_detect_s_max"] = max(heat) if heat else None
-    report["misattributed"] = sum(
-        r["false_positives"] for n, r in judged.items() if not n.startswith(HARMLESS)
-    )
-    report["false_positives"] = sum(
-        len(r["detections"]) for n, r in results.items() if n.startswith(HARMLESS)
-    )
-    cold = [
-        r["resume_s"]
-        for n, r in results.items()
-        if r.get("resume_s") is not None and n != "dead-middle-stored"
-    ]
-    report["resume_s_max_cold"] = max(cold) if cold else None
-    stored = results.get("dead-middle-stored", {})
-    report["resume_s_max_stored"] = stored.get("resume_s")
-    report["speed_fraction_k3"] = results.get("three-fail", {}).get("fraction_of_optimum")
-    report["speed_fraction_k4"] = results.get("two-fail", {}).get("fraction_of_optimum")
-    ratios = []
-    for name, r in results.items():
-        if (
-            name.startswith("dead-")
-            and r.get("learned_mm_per_step")
-            and len(r["working_segments"]) == 5
-        ):
-            ratios.append(r["learned_mm_per_step"] / best_baseline_k5(6, r["working_segments"]))
-    report["k5_speed_vs_best_baseline"] = min(ratios) if ratios else None
-    refined = {n: r for n, r in results.items() if n.startswith("refine-")}
-    report["refinement"] = {
-        name: {
-            "speed_after_resume_mm_per_s": r["speed_after_mm_per_s"],
-            "speed_end_mm_per_s": r["speed_end_mm_per_s"],
-            "switches": len(r["refinements"]),
-            "trials": (r["refinement"] or {}).get("trials"),
-            "excursions": (r["refinement"] or {}).get("excursions"),
-        }
-        for name, r in refined.items()
-    }
-    report["scenarios_passed"] = sum(r["passed"] for r in results.values())
-    report["scenarios_run"] = len(results)
-    report["phase_sweep_passed"] = sum(r["passed"] for r in sweeps.values())
-    report["phase_sweep_run"] = len(sweeps)
-    report["phase_sweep"] = phase_sweep(results, sweeps)
-    report["scenarios"] = results
+    report = summarise(results, sweeps)
     print(json.dumps(report))
     return 0
 
@@ -231,21 +301,11 @@ def phase_sweep(
         if not later:
             continue
         runs = [result, *later]
-        firsts = [r["detections"][0] if r["detections"] else None for r in runs]
+        firsts = [first_detection(r) for r in runs]
         if name.startswith(STEP_KINDS):
-            table[name] = {"steps": [d and d["latency_steps"] for d in firsts]}
+            table[name] = {"steps": [None if d is None else d["latency_steps"] for d in firsts]}
         else:
-            table[name] = {
-                "cycles": [
-                    d
-                    and (
-                        d["latency_cycles"]
-                        if d["latency_from_shown_cycles"] is None
-                        else d["latency_from_shown_cycles"]
-                    )
-                    for d in firsts
-                ]
-            }
+            table[name] = {"cycles": [None if d is None else cycles_latency(d) for d in firsts]}
     return table
 
 

@@ -374,15 +374,17 @@ async def run_learn_job(
 
 def load_stored_gaits(
     state_dir: Path, params: RobotParams
-) -> tuple[dict[str, Gait], list[dict[str, str]]]:
-    """The gaits in ``state_dir`` learned for this robot, and the files that were refused."""
+) -> tuple[dict[str, Gait], set[str], list[dict[str, str]]]:
+    """The gaits in ``state_dir`` learned for this robot, the names of those among them that
+    online refinement wrote (``controller.refine``), and the files that were refused."""
     from learning.mdp import GaitMDP  # noqa: PLC0415
     from learning.store import load  # noqa: PLC0415
 
     gaits: dict[str, Gait] = {}
+    refined: set[str] = set()
     problems: list[dict[str, str]] = []
     if not state_dir.is_dir():
-        return gaits, problems
+        return gaits, refined, problems
     for stale in state_dir.glob(".*.npz.*.tmp"):  # a write killed before its rename
         log.warning("stale_temporary_removed", file=str(stale))
         stale.unlink(missing_ok=True)
@@ -395,7 +397,9 @@ def load_stored_gaits(
                 raise ValueError("learned for another robot: " + "; ".join(mismatches))
             cycle = mdp.angles_deg(stored.greedy_cycle).reshape(-1, params.n_segments)
             gaits[path.stem] = Gait(path.stem, tuple(tuple(map(float, r)) for r in cycle))
+            if "refined" in stored.extra:
+                refined.add(path.stem)
         except Exception as exc:  # a bad file is reported and ignored, never fatal
             problems.append({"file": str(path), "error": str(exc)})
             log.warning("gait_file_ignored", file=str(path), error=str(exc))
-    return gaits, problems
+    return gaits, refined, problems

@@ -98,6 +98,11 @@ HOLD_PRESS_DEG = 8.0
 FAILED_PROBE_EVERY = 25
 #: The watchdog is not pinged while the loop's last this many cycles all overran.
 WATCHDOG_OVERRUN_STREAK = 3
+#: Lockstep only: a relearning run takes this long on the shared clock, whatever its wall time
+#: (the robot holds for it, then the clock stands until the worker is done, and its gait is
+#: walked no sooner). The harness's cycles then do not depend on the machine's pace; the wall
+#: time is reported apart (``learn_wall_s``).
+LOCKSTEP_LEARN_S = 3.0
 
 
 class State(enum.StrEnum):
@@ -107,6 +112,25 @@ class State(enum.StrEnum):
     RELEARNING = "relearning"
     IMMOBILE = "immobile"
     ESTOP = "estop"
+
+
+def relearned(job: LearnJob) -> tuple[str, dict[str, Any]]:
+    """What a finished relearning run kept (``learned``: its own gait; ``reference``: a
+    reference gait it found faster in the model) and its figures, for the resume record: the
+    learner's own gait's model speed apart from the kept one's, so a weak learner shows."""
+    result = job.result or {}
+    candidates = result["candidates_mm_per_step"]
+    source = result["source"]
+    return ("learned" if source == "learned" else "reference"), {
+        "reference": None if source == "learned" else source,
+        "learned_mm_per_step": round(float(candidates["learned"]), 4),
+        "kept_mm_per_step": round(float(result["mm_per_step"]), 4),
+        "references_mm_per_step": {
+            name: round(float(value), 4) for name, value in candidates.items() if name != "learned"
+        },
+        "learn_wall_s": round((job.ended_s or time.monotonic()) - job.started_s, 2),
+        "warm_start": result.get("warm_start"),
+    }
 
 
 def _percentiles(values: collections.deque[float], *qs: float) -> list[float]:
@@ -322,7 +346,9 @@ class Runtime:
         )
         self.odometer = Odometer(settings.params)
         self.gaits: dict[str, Gait] = dict(gaits or builtin_gaits(n))
-        stored, self.state_errors = load_stored_gaits(settings.state_dir, settings.params)
+        stored, self._refined_gaits, self.state_errors = load_stored_gaits(
+            settings.state_dir, settings.params
+        )
         self.gaits.update(stored)
         if settings.default_gait not in self.gaits:
             raise ConfigError(
@@ -337,6 +363,9 @@ class Runtime:
         self._step_mark: tuple[float, float] | None = None  # (time, odometry) at a step's start
         self.learn_job: LearnJob | None = None
         self._learn_task: asyncio.Task[LearnJob] | None = None
+        # lockstep: the cycle from which a relearning run's gait is walked, and what does it
+        self._lockstep_due: int | None = None
+        self._lockstep_resume: Callable[[], None] | None = None
         self.health = HealthMonitor(
             self.servo_map,
             settings.health,
@@ -454,8 +483,8 @@ class Runtime:
         lockstep = self.settings.lockstep
         while not self._stopping.is_set():
             if lockstep:
-                # no waiting for the wall clock: time is the cycle count (while a gait is being
-                # learned the robot holds, and the shared clock runs on at the machine's pace)
+                # no waiting for the wall clock: time is the cycle count (a relearning run
+                # holds the robot for LOCKSTEP_LEARN_S of it, see _lockstep_learning)
                 await asyncio.sleep(0)
                 if self._stopping.is_set():
                     break
@@ -495,11 +524,27 @@ class Runtime:
                 await self._hold_clock()
                 next_s = loop.time()
             refining = self._refine_task
+            if lockstep:
+                await self._lockstep_learning()
             if lockstep and refining is not None and not refining.done():
                 # the shared clock waits for the tables (a few ms): refinement then starts at
                 # the same step however fast the machine reads a file
                 await asyncio.wait({refining})
                 next_s = loop.time()
+
+    async def _lockstep_learning(self) -> None:
+        """Lockstep: a relearning run whose shared-clock time is up is waited for, the clock
+        standing, and its gait is walked from this cycle (see ``LOCKSTEP_LEARN_S``)."""
+        due = self._lockstep_due
+        if due is None or self.health.cycle < due:
+            return
+        task = self._learn_task
+        if self.state is State.RELEARNING and task is not None and not task.done():
+            await asyncio.wait({task})  # its done callbacks (``then``) run before this wakes
+        self._lockstep_due = None
+        resume, self._lockstep_resume = self._lockstep_resume, None
+        if resume is not None:
+            resume()
 
     def _since_start_s(self, t_s: float) -> float:
         """A time of ``now_s``'s clock as ``status`` and telemetry give times: seconds since the
@@ -700,7 +745,7 @@ class Runtime:
         self._stop_refining()
         self._cancel_learning()
         if name in self.gaits:
-            self._resume(name, "stored")
+            self._resume(name, "refined" if name in self._refined_gaits else "stored")
             return
         if not self.settings.relearn.enabled:
             self.state = State.HOLDING
@@ -717,14 +762,24 @@ class Runtime:
         def finished(job: LearnJob) -> None:
             if self.state is not State.RELEARNING or self.working != working:
                 return  # stopped, or another failure started another run
-            if job.gait is not None:
-                self._resume(job.gait.name, "learned")
+            if job.gait is not None and job.result is not None:
+                self._resume(job.gait.name, *relearned(job))
             else:
                 self.state = State.HOLDING
                 self.reason = job.message
 
+        def then(job: LearnJob) -> None:
+            due = self._lockstep_due
+            if self.settings.lockstep and due is not None and self.health.cycle < due:
+                self._lockstep_resume = lambda: finished(job)  # at the cycle due
+            else:
+                finished(job)
+
+        # lockstep: the run takes LOCKSTEP_LEARN_S of the shared clock, whatever its wall time
+        self._lockstep_due = self.health.cycle + math.ceil(LOCKSTEP_LEARN_S / self.period_s)
+        self._lockstep_resume = None
         self._start_learning(
-            LearnJob(working, trials, steps, self.settings.relearn.budget_s, warm), True, finished
+            LearnJob(working, trials, steps, self.settings.relearn.budget_s, warm), True, then
         )
         log.warning(
             "relearning",
@@ -772,7 +827,11 @@ class Runtime:
             if self.learn_job is not None:
                 self.learn_job.state = "cancelled"
 
-    def _resume(self, name: str, source: str) -> None:
+    def _resume(self, name: str, kept: str, learned: dict[str, Any] | None = None) -> None:
+        """Walk (or hold) on ``name``: ``kept`` says what it is (``learned``: the relearning
+        run's own gait; ``reference``: a reference gait that run found faster; ``stored``: a
+        gait learned before, from the state directory; ``refined``: one that online
+        refinement wrote there); ``learned``: the relearning run's figures."""
         self.gait = self.gaits[name]
         self.gait_name = name
         self.step_index = 0
@@ -784,11 +843,11 @@ class Runtime:
             self._walk_started = (self.now_s(), self.odometer.distance_mm)
         record = {
             "gait": name,
-            "source": source,
+            "kept": kept,
             "working_segments": list(self.working),
             "at_s": self._since_start_s(self.now_s()),
             "cycle": self.health.cycle,
-        }
+        } | (learned or {})
         self.resumes.append(record)
         log.warning("resumed", **record)
         self._start_refining()

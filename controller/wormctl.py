@@ -435,10 +435,18 @@ def format_status(status: Any) -> str:
             )
         lines.append(text)
     for resume in _dicts(_get(status, "resumes")):
-        lines.append(
-            f"walked on: {_cell(resume.get('gait'))} ({_cell(resume.get('source'))}) at cycle "
-            f"{_cell(resume.get('cycle'))}"
+        kept = _cell(resume.get("kept"))
+        if resume.get("reference"):
+            kept += f" {_cell(resume.get('reference'))}"
+        text = (
+            f"walked on: {_cell(resume.get('gait'))} ({kept}) at cycle {_cell(resume.get('cycle'))}"
         )
+        if resume.get("learned_mm_per_step") is not None:
+            text += (
+                f"; the learner's own gait {_cell(resume.get('learned_mm_per_step'))} mm/step, "
+                f"kept {_cell(resume.get('kept_mm_per_step'))} (model)"
+            )
+        lines.append(text)
     gait = _get(status, "gait")
     if isinstance(gait, dict):
         lines.append(f"gait: {_cell(gait.get('name'))}, step {_cell(gait.get('step'))}")

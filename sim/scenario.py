@@ -70,6 +70,7 @@ without being a false positive."""
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import signal
@@ -77,7 +78,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -354,6 +355,8 @@ def summarise(
         ]
         earlier = [o for o in resolved if o <= at_s + 1e-9]
         onset = min(own)[0] if own else (max(earlier) if earlier else first_onset)
+        # a verdict before its segment's fault began cannot be of that fault
+        early = bool(own) and failure["cycle"] < round(min(own)[0] / period)
         # a step fault starts as a step begins, in the cycle the step before it ended: that
         # step is not one the detection took
         at_boundary = bool(own) and min(own)[1]
@@ -379,6 +382,7 @@ def summarise(
                 if shown_cycle is None
                 else failure["cycle"] - shown_cycle,
                 "segment": failure["segment"],
+                "early": early,
                 "kind": failure["kind"],
                 "reason": failure["reason"],
                 "cycle": failure["cycle"],
@@ -398,7 +402,6 @@ def summarise(
                 ),
             }
         )
-    learning = final.get("learning") or {}
     resume_s = None
     resume_cycles = None
     if failures and resumes:
@@ -406,10 +409,11 @@ def summarise(
         after = [r for r in resumes if r["cycle"] >= last_failure_cycle]
         if after:
             # with a stored gait the resume is a matter of cycles on the shared clock; when a
-            # gait was learned, the learning's wall time (the loop holds, cycling on meanwhile)
+            # gait was learned, the learning's wall time (on the shared clock a relearning run
+            # takes a fixed time, controller.runtime.LOCKSTEP_LEARN_S)
             resume_cycles = after[0]["cycle"] - last_failure_cycle
-            if after[0]["source"] == "learned":
-                resume_s = float(learning.get("elapsed_s") or 0.0)
+            if after[0].get("learn_wall_s") is not None:
+                resume_s = float(after[0]["learn_wall_s"])
             else:
                 resume_s = resume_cycles * period
     # fixed windows on the shared clock, not the last cycle the harness happened to see
@@ -430,9 +434,6 @@ def summarise(
                 _x_at(positions, resumed_s + AFTER_S) - _x_at(positions, resumed_s)
             ) / AFTER_S
     working = final.get("working_segments") or []
-    fraction = None
-    if learning.get("mm_per_step") is not None and 3 <= len(working) <= 4:
-        fraction = learning["mm_per_step"] / optimum_mm_per_step(scenario["segments"], working)
     result = {
         "scenario": scenario["name"],
         "state": final["state"],
@@ -458,13 +459,14 @@ def summarise(
         "working_segments": working,
         "detections": detections,
         "segments_named": [d["segment"] for d in detections],
-        "false_positives": sum(1 for d in detections if d["segment"] not in faulted),
+        "faulted_segments": sorted(faulted),
+        "expected_segments": scenario["expect"].get("detected_segments"),
+        "false_positives": sum(1 for d in detections if d["segment"] not in faulted or d["early"]),
         "resume_s": resume_s,
         "resume_cycles": resume_cycles,
-        "learn_wall_s": learning.get("elapsed_s"),
-        "learned_source": learning.get("source"),
-        "learned_mm_per_step": learning.get("mm_per_step"),
-        "fraction_of_optimum": fraction,
+        "resumes": resumes,
+        "kept": resumes[-1]["kept"] if resumes else None,
+        "relearnings": relearnings(scenario, failures, resumes),
         "speed_before_mm_per_s": before,
         "speed_after_mm_per_s": after_speed,
         "speed_overall_mm_per_s": (_x_at(positions, end_s) - _x_at(positions, 2.0))
@@ -483,6 +485,14 @@ def summarise(
     result["failed_expectations"] = check(scenario["expect"], result)
     result["passed"] = not result["failed_expectations"]
     return result
+
+
+def detection_latency_field(detection: dict[str, Any]) -> str:
+    """The latency in cycles a detection is judged by: from when its fault showed on the line,
+    where that is known (a stuck or overheating servo), else from the fault's onset."""
+    if detection["latency_from_shown_cycles"] is None:
+        return "latency_cycles"
+    return "latency_from_shown_cycles"
 
 
 #: Failure kinds (``controller.health``) timed also from when the fault showed: the key of the
@@ -523,12 +533,65 @@ def fault_onsets(
     return onsets
 
 
-def optimum_mm_per_step(segments: int, working: Sequence[int]) -> float:
+@functools.cache
+def optimum_mm_per_step(segments: int, working: tuple[int, ...]) -> float:
+    """The exact optimum's model speed over ``working`` (computable up to four segments)."""
     from learning.mdp import GaitMDP  # noqa: PLC0415
     from learning.optimum import optimum  # noqa: PLC0415
     from sim.params import RobotParams  # noqa: PLC0415
 
-    return optimum(GaitMDP(RobotParams(n_segments=segments), tuple(working))).mm_per_step
+    return optimum(GaitMDP(RobotParams(n_segments=segments), working)).mm_per_step
+
+
+#: The exact optimum is computed for relearnings over at most this many working segments.
+OPTIMUM_MAX_WORKING = 4
+
+
+def relearnings(
+    scenario: dict[str, Any],
+    failures: Sequence[dict[str, Any]],
+    resumes: Sequence[dict[str, Any]],
+    optimum: Callable[[int, tuple[int, ...]], float] | None = None,
+) -> list[dict[str, Any]]:
+    """Each relearning run that resumed the walk: what it kept, and the learner's own gait's
+    model speed apart from the kept gait's, against the exact optimum (up to
+    ``OPTIMUM_MAX_WORKING`` working segments) and against the better reference gait. A learner
+    that walks backward then shows, whatever the kept gait does. ``optimum``: (segments,
+    working) -> mm per step, by default ``optimum_mm_per_step``."""
+    optimum = optimum or optimum_mm_per_step
+    runs = []
+    for resume in resumes:
+        if resume.get("learned_mm_per_step") is None:
+            continue  # a stored gait: nothing was learned
+        working = tuple(resume["working_segments"])
+        learned = float(resume["learned_mm_per_step"])
+        kept = float(resume["kept_mm_per_step"])
+        best_reference = max(resume["references_mm_per_step"].values())
+        best = (
+            optimum(int(scenario["segments"]), working)
+            if len(working) <= OPTIMUM_MAX_WORKING
+            else None
+        )
+        failed_before = [f["cycle"] for f in failures if f["cycle"] <= resume["cycle"]]
+        runs.append(
+            {
+                "working_segments": list(working),
+                "kept": resume["kept"],
+                "reference": resume.get("reference"),
+                "learned_mm_per_step": learned,
+                "kept_mm_per_step": kept,
+                "best_reference_mm_per_step": best_reference,
+                "optimum_mm_per_step": best,
+                "learned_vs_optimum": None if best is None else learned / best,
+                "kept_vs_optimum": None if best is None else kept / best,
+                "learned_vs_best_reference": learned / best_reference,
+                "kept_vs_best_reference": kept / best_reference,
+                "learner_beat_reference": learned > best_reference,
+                "learn_wall_s": resume.get("learn_wall_s"),
+                "resume_cycles": resume["cycle"] - max(failed_before) if failed_before else None,
+            }
+        )
+    return runs
 
 
 def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
@@ -546,19 +609,26 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
         failed.append(
             f"detected segments {result['segments_named']}, expected {expect['detected_segments']}"
         )
-    if "detect_cycles_max" in expect:
-        for d in detections:  # from when the fault showed, where that is known
-            field = (
-                "latency_cycles"
-                if d["latency_from_shown_cycles"] is None
-                else "latency_from_shown_cycles"
-            )
-            if (d[field] or 0) > expect["detect_cycles_max"]:
-                failed.append(f"{field} {d[field]} > {expect['detect_cycles_max']}")
-    if "detect_steps_max" in expect and detections:
-        worst = max(d["latency_steps"] or 0 for d in detections)
-        if worst > expect["detect_steps_max"]:
-            failed.append(f"latency_steps {worst} > {expect['detect_steps_max']}")
+    for key in ("detect_cycles_max", "detect_steps_max"):
+        if key not in expect:
+            continue
+        limit = expect[key]
+        # a fault no verdict named has no latency to hold to the limit: it fails it
+        wanted = expect.get("detected_segments")
+        missed = sorted(
+            set(result["faulted_segments"] if wanted is None else wanted)
+            - set(result["segments_named"])
+        )
+        for segment in missed:
+            failed.append(f"segment {segment} not detected: no latency within {key} {limit}")
+        if not detections and not missed:
+            failed.append(f"no detection: no latency within {key} {limit}")
+        for d in detections:
+            field = detection_latency_field(d) if key == "detect_cycles_max" else "latency_steps"
+            if d[field] is None:
+                failed.append(f"segment {d['segment']}: {field} unknown, {key} {limit} not shown")
+            elif d[field] > limit:
+                failed.append(f"segment {d['segment']}: {field} {d[field]} > {limit}")
     if "resume_s_max" in expect and (
         result["resume_s"] is None or result["resume_s"] > expect["resume_s_max"]
     ):

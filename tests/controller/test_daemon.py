@@ -13,6 +13,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from controller import daemon
@@ -22,6 +23,11 @@ from controller.runtime import Runtime
 from controller.sdnotify import Notifier
 from controller.server import AlreadyRunningError
 from controller.wormctl import Connection, request
+from learning.baselines import two_motion
+from learning.mdp import GaitMDP
+from learning.store import save_result
+from learning.training import TrainConfig, TrainResult
+from learning.warm import gait_policy
 from sim.params import Course, RobotParams
 from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
@@ -437,7 +443,7 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
         status = await wait_for_state(path, "walking", 60.0)
         assert status["gait"]["name"] == "learned-01345"
         (resume,) = status["resumes"]
-        assert resume["source"] == "learned"
+        assert resume["kept"] in ("learned", "reference")
         assert status["failures"][0]["at_s"] < resume["at_s"] < 120.0  # since the start
         # a short run keeps the fastest of its gait and the reference gaits over segments 0-1,3-5
         assert status["learning"]["mm_per_step"] >= max(
@@ -465,8 +471,38 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
             if status["resumes"]:
                 break
             await asyncio.sleep(0.05)
-        assert status["resumes"][0]["source"] == "stored"
+        assert status["resumes"][0]["kept"] == "stored"
         assert status["gait"]["name"] == "learned-01345"
+
+
+@pytest.mark.parametrize("refined", [False, True])
+async def test_a_stored_gait_resumes_as_stored_or_as_refined(short_dir, refined):
+
+    mdp = GaitMDP(RobotParams(), (0, 1, 3, 4, 5), dense=False)
+    cycle = list(two_motion(mdp).cycle)
+    result = TrainResult(
+        config=TrainConfig(algorithm="actor-critic-factored"),
+        arrays=gait_policy(mdp, cycle),
+        trial_rewards=np.zeros(0),
+        greedy_cycle=cycle,
+        greedy_path=cycle,
+        wall_s=0.0,
+        table_bytes=0,
+        extra={"refined": {"gait": "refined-01345"}} if refined else {},
+    )
+    (short_dir / "state").mkdir()
+    save_result(short_dir / "state" / "learned-01345.npz", mdp, result)
+    async with running(make_config(short_dir, f"e2e-kept-{refined}"), robot_on()) as (path, _t):
+        await walk_for(path, 0.5)
+        await call(path, "fault", action="inject", segment=2, kind="dead")
+        for _ in range(60):
+            status = await call(path, "status")
+            if status["resumes"]:
+                break
+            await asyncio.sleep(0.05)
+        (resume,) = status["resumes"]
+        assert resume["kept"] == ("refined" if refined else "stored")
+        assert resume["gait"] == "learned-01345" and "learned_mm_per_step" not in resume
 
 
 async def test_four_failed_segments_leave_it_immobile_with_the_reason(short_dir):

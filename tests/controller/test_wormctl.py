@@ -554,10 +554,24 @@ def test_status_shows_failures_learning_and_resumes():
                 "mm_per_step": 29.8,
                 "source": "learned",
             },
-            "resumes": [{"gait": "learned-01345", "source": "learned", "cycle": 160}],
+            "resumes": [
+                {
+                    "gait": "learned-01345",
+                    "kept": "reference",
+                    "reference": "two-motion",
+                    "learned_mm_per_step": 26.1,
+                    "kept_mm_per_step": 29.53,
+                    "cycle": 160,
+                },
+                {"gait": "learned-01345", "kept": "stored", "cycle": 400},
+            ],
         }
     )
     assert "because: learning a gait over segments 0, 1, 3, 4, 5" in text
     assert "failed: segment 2 (servos 9) at cycle 38, step 4: servo 9: no reply" in text
     assert "learned-01345, 29.8 mm/step" in text
-    assert "walked on: learned-01345 (learned) at cycle 160" in text
+    assert (
+        "walked on: learned-01345 (reference two-motion) at cycle 160; the learner's own gait "
+        "26.1 mm/step, kept 29.5 (model)"
+    ) in text
+    assert "walked on: learned-01345 (stored) at cycle 400\n" in text + "\n"

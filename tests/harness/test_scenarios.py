@@ -42,12 +42,18 @@ def test_a_dead_middle_segment_is_found_and_walked_around(workdir):
     assert result["speed_after_mm_per_s"] > 10.0
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)
 def test_the_figures_do_not_depend_on_the_machines_pace(workdir):
-    first = run("stuck-head", workdir / "a")
-    second = run("stuck-head", workdir / "b")
-    for key in ("detections", "speed_before_mm_per_s", "speed_after_mm_per_s"):
+    # a run that relearns: the learning worker's wall time differs between the runs, and on the
+    # shared clock a relearning run takes a fixed time, so the cycles do not
+    first = run("dead-middle", workdir / "a")
+    second = run("dead-middle", workdir / "b")
+    (relearning,) = first["relearnings"]
+    assert relearning["resume_cycles"] is not None and first["speed_after_mm_per_s"] > 10.0
+    for key in ("detections", "resume_cycles", "speed_before_mm_per_s", "speed_after_mm_per_s"):
         assert first[key] == second[key], key
+    for key in ("working_segments", "kept", "learned_mm_per_step", "kept_mm_per_step"):
+        assert first["relearnings"][0][key] == second["relearnings"][0][key], key
 
 
 @pytest.mark.timeout(120)
@@ -169,7 +175,7 @@ def test_faults_that_show_late_are_timed_from_when_they_show_as_well_as_from_the
     assert hot["latency_cycles"] == 101 and hot["latency_s"] == pytest.approx(5.05)
     assert stuck["shown_cycle"] == 146 and stuck["latency_from_shown_cycles"] == 4
     assert stuck["latency_cycles"] == 10
-    assert result["failed_expectations"] == ["latency_from_shown_cycles 4 > 3"]
+    assert result["failed_expectations"] == ["segment 4: latency_from_shown_cycles 4 > 3"]
 
 
 @pytest.mark.parametrize(
@@ -207,9 +213,15 @@ def test_a_bad_scenario_names_its_key(tmp_path):
 def test_expectations_are_checked():
     result = {
         "detections": [
-            {"latency_cycles": 5, "latency_from_shown_cycles": None, "latency_steps": 1}
+            {
+                "segment": 3,
+                "latency_cycles": 5,
+                "latency_from_shown_cycles": None,
+                "latency_steps": 1,
+            }
         ],
         "segments_named": [3],
+        "faulted_segments": [2],
         "resume_s": 12.0,
         "speed_after_mm_per_s": 4.0,
         "state": "walking",
@@ -224,7 +236,8 @@ def test_expectations_are_checked():
         "immobile": True,
     }
     failed = scenario.check(expect, result)
-    assert len(failed) == 6, failed
+    # segments, segment 2 missed, segment 3's latency, resume, speed, immobile, false positive
+    assert len(failed) == 7, failed
     assert scenario.check({}, result | {"false_positives": 0}) == []
 
 
@@ -235,3 +248,120 @@ def test_every_shipped_scenario_loads():
         loaded = scenario.load_scenario_file(path)
         assert loaded["name"] == path.stem
         json.dumps(loaded)
+
+
+def summarised(expect: dict[str, Any], failures: list[dict[str, Any]], **final: Any):
+    """A dead segment 2 from cycle 100 (5.0 s at 0.05 s), judged by ``expect``."""
+    period = 0.05
+    loaded = {
+        "name": "x",
+        "segments": 6,
+        "duration_s": 10.0,
+        "expect": expect,
+        "faults": [{"kind": "dead", "segment": 2, "at_s": 5.0}],
+    }
+    status = {
+        "state": "holding",
+        "loop": {"cycles": 200},
+        "failures": failures,
+        "step_end_cycles": [20, 40, 60, 80, 100, 120],
+    } | final
+    positions = [{"t_s": i * period, "x_mm": i * 1.0} for i in range(201)]
+    return scenario.summarise(loaded, status, positions, period, 0)
+
+
+def failure(cycle: int, segment: int = 2) -> dict[str, Any]:
+    return {"segment": segment, "kind": "no_reply", "reason": "r", "cycle": cycle, "step": 4}
+
+
+def test_a_verdict_before_the_fault_began_is_a_false_positive():
+    result = summarised({"detected_segments": [2], "detect_cycles_max": 3}, [failure(40)])
+    (detection,) = result["detections"]
+    assert detection["early"] and detection["latency_cycles"] == -60
+    assert result["false_positives"] == 1
+    assert "1 false positives" in result["failed_expectations"]
+    on_time = summarised({"detected_segments": [2], "detect_cycles_max": 3}, [failure(102)])
+    assert on_time["passed"], on_time["failed_expectations"]
+    assert on_time["false_positives"] == 0 and not on_time["detections"][0]["early"]
+
+
+def test_a_missed_detection_fails_the_latency_expectation():
+    result = summarised({"detect_cycles_max": 3}, [])
+    assert result["failed_expectations"] == [
+        "segment 2 not detected: no latency within detect_cycles_max 3"
+    ]
+    steps = summarised({"detect_steps_max": 2, "detected_segments": [2]}, [])
+    assert (
+        "segment 2 not detected: no latency within detect_steps_max 2"
+        in steps["failed_expectations"]
+    )
+
+
+def test_a_detection_without_a_latency_fails_the_latency_expectation():
+    # no fault was put on segment 2 here: the verdict has no onset to count from
+    loaded = {
+        "name": "x",
+        "segments": 6,
+        "duration_s": 10.0,
+        "expect": {"detect_cycles_max": 3, "false_positives_max": 1},
+        "faults": [],
+    }
+    final = {"state": "holding", "loop": {"cycles": 200}, "failures": [failure(102)]}
+    result = scenario.summarise(loaded, final, [], 0.05, 0)
+    assert result["detections"][0]["latency_cycles"] is None
+    assert result["failed_expectations"] == [
+        "segment 2: latency_cycles unknown, detect_cycles_max 3 not shown"
+    ]
+
+
+def test_a_late_detection_fails_the_latency_expectation():
+    result = summarised({"detect_cycles_max": 3}, [failure(104)])
+    assert result["failed_expectations"] == ["segment 2: latency_cycles 4 > 3"]
+
+
+def resume(kept: str, learned: float, kept_mm: float, working=(0, 1, 3, 4, 5), cycle=150):
+    return {
+        "gait": "learned-" + "".join(map(str, working)),
+        "kept": kept,
+        "reference": None if kept == "learned" else "two-motion",
+        "working_segments": list(working),
+        "at_s": cycle * 0.05,
+        "cycle": cycle,
+        "learned_mm_per_step": learned,
+        "kept_mm_per_step": kept_mm,
+        "references_mm_per_step": {"two-motion": 29.53, "regressive-wave": 12.0},
+        "learn_wall_s": 3.2,
+    }
+
+
+def test_relearnings_report_the_learners_own_gait_apart_from_the_kept_one():
+    walked_backward = resume("reference", -6.62, 29.53)
+    result = summarised({}, [failure(102)], resumes=[walked_backward])
+    (run,) = result["relearnings"]
+    assert run["kept"] == "reference" and result["kept"] == "reference"
+    assert run["learned_vs_best_reference"] == pytest.approx(-6.62 / 29.53)
+    assert run["kept_vs_best_reference"] == pytest.approx(1.0)
+    assert run["learner_beat_reference"] is False
+    assert run["optimum_mm_per_step"] is None  # five segments: not computable
+    assert run["resume_cycles"] == 48 and result["resume_s"] == 3.2
+
+
+def test_relearnings_over_three_or_four_segments_are_held_to_the_exact_optimum():
+    runs = scenario.relearnings(
+        {"segments": 6},
+        [failure(102), failure(300, segment=1), failure(500, segment=3)],
+        [
+            resume("learned", 30.0, 30.0, cycle=150),
+            resume("learned", 19.5, 19.5, working=(0, 2, 4, 5), cycle=350),
+            resume("reference", 8.5, 9.83, working=(0, 2, 5), cycle=550),
+            {"gait": "learned-025", "kept": "stored", "working_segments": [0, 2, 5], "cycle": 600},
+        ],
+        optimum=lambda segments, working: {3: 10.07, 4: 20.0}[len(working)],
+    )
+    assert [r["kept"] for r in runs] == ["learned", "learned", "reference"]  # stored: no run
+    assert runs[0]["learned_vs_optimum"] is None
+    assert runs[1]["learned_vs_optimum"] == pytest.approx(19.5 / 20.0)
+    assert runs[2]["learned_vs_optimum"] == pytest.approx(8.5 / 10.07)
+    assert runs[2]["kept_vs_optimum"] == pytest.approx(9.83 / 10.07)
+    assert [r["learner_beat_reference"] for r in runs] == [True, False, False]
+    assert [r["resume_cycles"] for r in runs] == [48, 50, 50]
