@@ -35,6 +35,12 @@ from sim.protocol_sim import register_robot, unregister
 from sim.robot import DEFAULT_CALIBRATION, SimRobot
 
 SEGMENTS = 6
+SERVO_IDS = tuple(range(1, 4 * SEGMENTS + 1))
+
+
+def cycle_plan() -> ReadPlan:
+    """The read of every servo's status block that each timed cycle makes (after the goals)."""
+    return ReadPlan(SERVO_IDS)
 
 
 class TimedRobot(SimRobot):
@@ -64,8 +70,8 @@ async def measure(cycles: int) -> dict[str, float | int]:
     register_robot("bench-bus", robot)
     config = BusConfig(baud=115200)
     bus = Bus(SerialTransport.open("sim://bench-bus"), config)
-    ids = tuple(range(1, 4 * SEGMENTS + 1))
-    plan = ReadPlan(ids)
+    ids = SERVO_IDS
+    plan = cycle_plan()
     wire_s = plan.wire_time_s(config)
     steps = [goals_for(tuple(step)) for step in two_motion_gait(SEGMENTS).steps]
     await bus.write_register(ids, "torque_enable", p.TorqueMode.ON)
@@ -84,8 +90,39 @@ async def measure(cycles: int) -> dict[str, float | int]:
     wall = time.perf_counter() - wall0
     bus.close()
     unregister("bench-bus")
-    cpu_per_cycle = cpu / cycles
-    sim_per_cycle = robot.sim_cpu_s / cycles
+    return summarise(
+        cpu_s=cpu,
+        sim_cpu_s=robot.sim_cpu_s,
+        wall_s=wall,
+        cycles=cycles,
+        wire_s=wire_s,
+        servos=len(ids),
+        failed_reads=failed,
+        walked_mm=robot.true_position_mm - start_mm,
+        baud=config.baud,
+    )
+
+
+def summarise(
+    *,
+    cpu_s: float,
+    sim_cpu_s: float,
+    wall_s: float,
+    cycles: int,
+    wire_s: float,
+    servos: int,
+    failed_reads: int,
+    walked_mm: float,
+    baud: int,
+) -> dict[str, float | int]:
+    """The reported figures of ``cycles`` timed cycles: this process's CPU seconds ``cpu_s``, of
+    them ``sim_cpu_s`` inside the simulator, ``wall_s`` on the clock, and one cycle's wire time."""
+    if cycles <= 0 or wire_s <= 0:
+        raise ValueError(f"need cycles and a wire time, got {cycles}, {wire_s}")
+    if not 0 <= sim_cpu_s <= cpu_s:
+        raise ValueError(f"the simulator's CPU time {sim_cpu_s} is not part of {cpu_s}")
+    cpu_per_cycle = cpu_s / cycles
+    sim_per_cycle = sim_cpu_s / cycles
     return {
         "cpu_s_per_cycle": cpu_per_cycle,
         "wire_s_per_cycle": wire_s,
@@ -93,12 +130,12 @@ async def measure(cycles: int) -> dict[str, float | int]:
         "sim_cpu_s_per_cycle": sim_per_cycle,
         "bus_cpu_s_per_cycle": cpu_per_cycle - sim_per_cycle,
         "bus_ratio": (cpu_per_cycle - sim_per_cycle) / wire_s,
-        "wall_s_per_cycle": wall / cycles,
+        "wall_s_per_cycle": wall_s / cycles,
         "cycles": cycles,
-        "servos": len(ids),
-        "failed_reads": failed,
-        "walked_mm": robot.true_position_mm - start_mm,
-        "baud": config.baud,
+        "servos": servos,
+        "failed_reads": failed_reads,
+        "walked_mm": walked_mm,
+        "baud": baud,
     }
 
 

@@ -176,29 +176,69 @@ def small_part(part: str, seeds: Sequence[int], processes: int) -> dict[str, Any
         "two_motion_mm_per_step": mdp.cycle_speed(mdp.gait_states(two_motion_gait(n)))[0],
         "regressive_wave_mm_per_step": mdp.cycle_speed(mdp.gait_states(regressive_wave(n)))[0],
     }
-    for objective in OBJECTIVES:
-        unit = "mm_per_step" if objective == "mm_per_step" else "mm_per_s"
-        reference = (
-            best[objective].mm_per_step if unit == "mm_per_step" else (best[objective].mm_per_s)
-        )
-        for algorithm in FORMS:
-            mine = [r for r in runs if r["algorithm"] == algorithm and r["objective"] == objective]
-            fractions = [r[unit] / reference for r in mine]
-            for r, fraction in zip(mine, fractions, strict=True):
-                r["fraction_of_optimum"] = fraction
-            key = f"{'factored' if algorithm == FACTORED else 'joint'}_{objective}"
-            out[key] = {
-                "fraction_of_optimum_median": statistics.median(fractions),
-                "fraction_of_optimum_min": min(fractions),
-                "wall_s_median": statistics.median(r["wall_s"] for r in mine),
-                "runs": mine,
-            }
+    optima = {
+        "mm_per_step": best["mm_per_step"].mm_per_step,
+        "mm_per_s": best["mm_per_s"].mm_per_s,
+    }
+    out.update(form_summaries(runs, optima))
+    for key, summary in out.items():
+        if isinstance(summary, dict) and "runs" in summary:
+            fractions = [r["fraction_of_optimum"] for r in summary["runs"]]
             log(
-                f"[{part}] {algorithm} {objective}: median {statistics.median(fractions):.3f} "
+                f"[{part}] {key}: median {summary['fraction_of_optimum_median']:.3f} "
                 f"of the optimum, per seed {[round(f, 3) for f in fractions]}"
             )
     out["part_wall_s"] = time.perf_counter() - started
     return out
+
+
+def fractions_of_optimum(
+    runs: Sequence[dict[str, Any]], unit: str, optimum_value: float
+) -> dict[str, Any]:
+    """Each run's ``unit`` (``mm_per_step`` or ``mm_per_s``) over the optimum, set on the run as
+    ``fraction_of_optimum``; their median and minimum. Nothing is clipped: a fraction above 1
+    would say the optimum is wrong."""
+    if not runs:
+        raise ValueError("no runs to summarise")
+    if not optimum_value > 0:
+        raise ValueError(f"the optimum must be positive, got {optimum_value}")
+    fractions = [run[unit] / optimum_value for run in runs]
+    for run, fraction in zip(runs, fractions, strict=True):
+        run["fraction_of_optimum"] = fraction
+    return {
+        "fraction_of_optimum_median": statistics.median(fractions),
+        "fraction_of_optimum_min": min(fractions),
+    }
+
+
+def form_summaries(
+    runs: Sequence[dict[str, Any]], optima: dict[str, float]
+) -> dict[str, dict[str, Any]]:
+    """Per form and objective (``factored_mm_per_step``, ``joint_mm_per_s``, ...): the fractions
+    of ``optima[objective]`` (the objective's own unit), the median wall time and the runs."""
+    out: dict[str, dict[str, Any]] = {}
+    for objective in OBJECTIVES:
+        for algorithm in FORMS:
+            mine = [r for r in runs if r["algorithm"] == algorithm and r["objective"] == objective]
+            key = f"{'factored' if algorithm == FACTORED else 'joint'}_{objective}"
+            out[key] = {
+                **fractions_of_optimum(mine, objective, optima[objective]),
+                "wall_s_median": statistics.median(r["wall_s"] for r in mine),
+                "runs": mine,
+            }
+    return out
+
+
+def speed_summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Median and minimum mm/step of ``runs`` (where there is no exact optimum to compare with)."""
+    if not runs:
+        raise ValueError("no runs to summarise")
+    speeds = [r["mm_per_step"] for r in runs]
+    return {
+        "mm_per_step_median": statistics.median(speeds),
+        "mm_per_step_min": min(speeds),
+        "runs": list(runs),
+    }
 
 
 def same_cycle(a: Sequence[int], b: Sequence[int]) -> bool:
@@ -215,11 +255,10 @@ def qlearning_part(seeds: Sequence[int], processes: int) -> dict[str, Any]:
     runs = run_jobs(
         mdp, [("qlearning", "q-learning", seed, "mm_per_step") for seed in seeds], processes
     )
-    for run in runs:
-        run["fraction_of_optimum"] = run["mm_per_step"] / best.mm_per_step
+    summary = fractions_of_optimum(runs, "mm_per_step", best.mm_per_step)
     fractions = [run["fraction_of_optimum"] for run in runs]
     log(
-        f"[qlearning] median {statistics.median(fractions):.3f}, "
+        f"[qlearning] median {summary['fraction_of_optimum_median']:.3f}, "
         f"per seed {[round(f, 3) for f in fractions]}"
     )
     return {
@@ -227,8 +266,7 @@ def qlearning_part(seeds: Sequence[int], processes: int) -> dict[str, Any]:
         "budget": BUDGETS["qlearning"],
         "seeds": list(seeds),
         "optimum_mm_per_step": best.mm_per_step,
-        "fraction_of_optimum_median": statistics.median(fractions),
-        "fraction_of_optimum_min": min(fractions),
+        **summary,
         "runs": runs,
     }
 
@@ -250,13 +288,8 @@ def five_part(seeds: Sequence[int], processes: int) -> dict[str, Any]:
     runs = run_jobs(mdp, jobs, processes)
     for algorithm in FORMS:
         mine = [r for r in runs if r["algorithm"] == algorithm]
-        speeds = [r["mm_per_step"] for r in mine]
-        out["factored" if algorithm == FACTORED else "joint"] = {
-            "mm_per_step_median": statistics.median(speeds),
-            "mm_per_step_min": min(speeds),
-            "runs": mine,
-        }
-        log(f"[five] {algorithm}: per seed {[round(v, 2) for v in speeds]} mm/step")
+        out["factored" if algorithm == FACTORED else "joint"] = speed_summary(mine)
+        log(f"[five] {algorithm}: per seed {[round(r['mm_per_step'], 2) for r in mine]} mm/step")
     return out
 
 

@@ -12,9 +12,24 @@ the two-motion gait:
    answer in the same thread, so it includes theirs), overruns, and the telemetry lines the
    watchers received. Target: jitter p99 at most 2 ms, with the watchers.
 2. **Wire time** at 115200 baud (the simulator holds every reply for its wire time), the period
-   computed by the daemon from the read plan (``loop.period_margin``): ``wire_fraction``, the
-   achieved loop rate (cycles per second) over the wire-limited rate of the read plan
-   (1 / the line time of one cycle: the goal packet and every read). Target: at least 0.9.
+   computed by the daemon from the read plan (``loop.period_margin``). Two figures of the
+   achieved loop rate (cycles per second):
+
+   * ``wire_rate_fraction`` (named ``wire_fraction`` before; the same figure): against the
+     wire-limited rate, 1 / the line time of one cycle (the goal packet and every read,
+     averaged over the cycles with and without the round-robin health read:
+     ``controller.config.cycle_wire_time_s(config, mean=True)``), i.e. the wire time x the
+     cycles per second. 1.0 would be a line never idle. The period policy caps it: the period
+     is the longest cycle's wire time x (1 + ``loop.period_margin``), 1.1 by default, so a loop
+     that keeps every deadline reaches about 0.90 and no more.
+   * ``wire_period_fraction``: against the configured period, 1 / ``period_s``: 1.0 when the
+     loop keeps up with its period, less for every overrun (each costs a whole period).
+
+   ``wire_rate_fraction_cap`` is that cap, the wire time over the period (0.904 at the
+   defaults). Target: ``wire_rate_fraction`` at least 0.95, which no loop can meet under
+   today's period policy (the cap is below it): a period closer to the wire time, measured on
+   the line, is the work that can. ``wire_period_fraction`` shows meanwhile how well the loop
+   keeps the period it has.
 """
 
 from __future__ import annotations
@@ -35,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from controller import daemon
 from controller.config import config_from_mapping, cycle_wire_time_s
+from controller.logs import configure_logging
 from controller.sdnotify import Notifier
 from controller.wormctl import Connection, request
 
@@ -61,6 +77,9 @@ async def run_daemon(sections: dict[str, Any], seconds: float, watchers: int) ->
     path = workdir / "wormd.sock"
     data = {"socket": {"path": str(path)}, "logging": {"level": "warning"}} | sections
     config = config_from_mapping(data)
+    # What wormd's main does before it runs: without it structlog prints every event, debug
+    # included, on stdout (where this bench's JSON goes) and the loop pays for rendering them.
+    configure_logging(config.logging.level, config.logging.format)
     task = asyncio.create_task(daemon.run(config, Notifier(None)))
     stop = asyncio.Event()
     counts = [0] * watchers
@@ -130,9 +149,41 @@ async def main_async(seconds: float, watchers: int) -> dict[str, Any]:
         0,
     )
     wire_s = cycle_wire_time_s(wired["config"], mean=True)  # what the loop reads, on average
-    achieved_hz = wired["cycles"] / wired["elapsed_s"]
     log(f"[wire] {json.dumps(wired['loop'])}")
+    return summarise(fast, wired, wire_s, watchers, seconds)
+
+
+def rate_hz(cycles: int, elapsed_s: float) -> float:
+    """Cycles per second over a run."""
+    if elapsed_s <= 0:
+        raise ValueError(f"a run must last, got {elapsed_s} s")
+    return cycles / elapsed_s
+
+
+def wire_fractions(
+    cycles: int, elapsed_s: float, wire_s: float, period_s: float
+) -> dict[str, float]:
+    """The achieved rate against the wire-limited rate (1 / ``wire_s``) and the configured one
+    (1 / ``period_s``), and the most the first can be while the loop keeps its period."""
+    if wire_s <= 0 or period_s <= 0:
+        raise ValueError(f"wire time and period must be positive, got {wire_s}, {period_s}")
+    achieved = rate_hz(cycles, elapsed_s)
+    return {
+        "wire_rate_fraction": achieved * wire_s,
+        "wire_period_fraction": achieved * period_s,
+        "wire_rate_fraction_cap": wire_s / period_s,
+    }
+
+
+def summarise(
+    fast: dict[str, Any], wired: dict[str, Any], wire_s: float, watchers: int, seconds: float
+) -> dict[str, Any]:
+    """The reported figures of the two runs (each as ``run_daemon`` returns it; ``config`` is not
+    needed) and the wired run's mean cycle wire time ``wire_s``."""
     fast_loop = fast["loop"]
+    wired_loop = wired["loop"]
+    achieved_hz = rate_hz(wired["cycles"], wired["elapsed_s"])
+    fractions = wire_fractions(wired["cycles"], wired["elapsed_s"], wire_s, wired_loop["period_s"])
     return {
         "cycle_p50_ms": fast_loop["cycle_p50_ms"],
         "cycle_p99_ms": fast_loop["cycle_p99_ms"],
@@ -141,19 +192,19 @@ async def main_async(seconds: float, watchers: int) -> dict[str, Any]:
         "period_ms": 1000 * fast_loop["period_s"],
         "overruns": fast_loop["overruns"],
         "cycles": fast["cycles"],
-        "achieved_hz": fast["cycles"] / fast["elapsed_s"],
+        "achieved_hz": rate_hz(fast["cycles"], fast["elapsed_s"]),
         "watchers": watchers,
         "watch_events_min": min(fast["watch_events"]) if watchers else None,
         "watch_events_expected": int(10 * seconds) if watchers else None,
         "distance_mm": fast["distance_mm"],
-        "wire_fraction": achieved_hz * wire_s,
+        **fractions,
         "wire_cycle_s": wire_s,
-        "wire_period_s": wired["loop"]["period_s"],
+        "wire_period_s": wired_loop["period_s"],
         "wire_achieved_hz": achieved_hz,
         "wire_limited_hz": 1.0 / wire_s,
-        "wire_cycle_p50_ms": wired["loop"]["cycle_p50_ms"],
-        "wire_cycle_p99_ms": wired["loop"]["cycle_p99_ms"],
-        "wire_overruns": wired["loop"]["overruns"],
+        "wire_cycle_p50_ms": wired_loop["cycle_p50_ms"],
+        "wire_cycle_p99_ms": wired_loop["cycle_p99_ms"],
+        "wire_overruns": wired_loop["overruns"],
         "wire_cycles": wired["cycles"],
         "wire_distance_mm": wired["distance_mm"],
         "wire_bus_timeouts": wired["bus_timeouts"],

@@ -24,7 +24,9 @@ import os
 import statistics
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,17 +36,16 @@ from sim.batch import random_level_transitions, transition_batch
 from sim.params import PAPER_LEVELS_DEG, RobotParams
 
 
-def _rates(
+def _timings(
     params: RobotParams,
     batch_size: int,
     repeats: int,
     workers: int,
     rng: np.random.Generator,
     continuous: bool,
-) -> tuple[list[float], float, float]:
-    """Transitions per second of each repeat, total timed seconds, mean sub-steps per row."""
-    rates: list[float] = []
-    seconds = 0.0
+) -> tuple[list[float], float]:
+    """Seconds of each repeat's ``transition_batch``, and the mean sub-steps per row."""
+    elapsed: list[float] = []
     substeps: list[float] = []
     n = params.n_segments
     for _ in range(repeats):
@@ -55,12 +56,53 @@ def _rates(
             start, goal = random_level_transitions(rng, batch_size, n, PAPER_LEVELS_DEG)
         began = time.perf_counter()
         transition_batch(start, goal, params, workers=workers)
-        elapsed = time.perf_counter() - began
-        seconds += elapsed
-        rates.append(batch_size / elapsed)
-        change = np.max(np.abs(goal - start), axis=1)
-        substeps.append(float(np.mean(np.maximum(1, np.ceil(change / params.substep_deg)))))
-    return rates, seconds, statistics.fmean(substeps)
+        elapsed.append(time.perf_counter() - began)
+        substeps.append(mean_substeps(start, goal, params.substep_deg))
+    return elapsed, statistics.fmean(substeps)
+
+
+def mean_substeps(start: np.ndarray, goal: np.ndarray, substep_deg: float) -> float:
+    """Mean sub-steps per row: the largest angle change over ``substep_deg``, rounded up, at
+    least one."""
+    change = np.max(np.abs(goal - start), axis=1)
+    return float(np.mean(np.maximum(1, np.ceil(change / substep_deg))))
+
+
+def rates(batch_size: int, elapsed_s: Sequence[float]) -> list[float]:
+    """Transitions per second of each repeat of ``batch_size`` rows."""
+    if not elapsed_s or min(elapsed_s) <= 0:
+        raise ValueError(f"need positive timings, got {list(elapsed_s)}")
+    return [batch_size / seconds for seconds in elapsed_s]
+
+
+def summarise(
+    *,
+    batch_size: int,
+    elapsed_s: Sequence[float],
+    single_elapsed_s: Sequence[float],
+    continuous_elapsed_s: Sequence[float],
+    substeps: float,
+    params: RobotParams,
+    workers: int,
+) -> dict[str, Any]:
+    """The reported figures from the timings of the three series of repeats (``--workers``
+    processes, one, and continuous angles with ``--workers``)."""
+    measured = rates(batch_size, elapsed_s)
+    return {
+        "transitions_per_s": round(statistics.median(measured)),
+        "transitions_per_s_best": round(max(measured)),
+        "transitions_per_s_1_thread": round(statistics.median(rates(batch_size, single_elapsed_s))),
+        "transitions_per_s_continuous": round(
+            statistics.median(rates(batch_size, continuous_elapsed_s))
+        ),
+        "batch_size": batch_size,
+        "segments": params.n_segments,
+        "substep_deg": params.substep_deg,
+        "mean_substeps": round(substeps, 2),
+        "workers": workers,
+        "repeats": len(elapsed_s),
+        "seconds": round(sum(elapsed_s) + sum(single_elapsed_s) + sum(continuous_elapsed_s), 3),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,28 +125,22 @@ def main(argv: list[str] | None = None) -> int:
         )
         transition_batch(warm_start, warm_goal, params, workers=args.workers)
 
-    rates, seconds, substeps = _rates(
+    elapsed, substeps = _timings(
         params, args.batch_size, args.repeats, args.workers, rng, continuous=False
     )
-    single, single_seconds, _ = _rates(
-        params, args.batch_size, args.repeats, 1, rng, continuous=False
-    )
-    continuous, continuous_seconds, _ = _rates(
+    single, _ = _timings(params, args.batch_size, args.repeats, 1, rng, continuous=False)
+    continuous, _ = _timings(
         params, args.batch_size, args.repeats, args.workers, rng, continuous=True
     )
-    result = {
-        "transitions_per_s": round(statistics.median(rates)),
-        "transitions_per_s_best": round(max(rates)),
-        "transitions_per_s_1_thread": round(statistics.median(single)),
-        "transitions_per_s_continuous": round(statistics.median(continuous)),
-        "batch_size": args.batch_size,
-        "segments": params.n_segments,
-        "substep_deg": params.substep_deg,
-        "mean_substeps": round(substeps, 2),
-        "workers": args.workers,
-        "repeats": args.repeats,
-        "seconds": round(seconds + single_seconds + continuous_seconds, 3),
-    }
+    result = summarise(
+        batch_size=args.batch_size,
+        elapsed_s=elapsed,
+        single_elapsed_s=single,
+        continuous_elapsed_s=continuous,
+        substeps=substeps,
+        params=params,
+        workers=args.workers,
+    )
     print(json.dumps(result))
     return 0
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
 from learning.baselines import baselines, evaluate_gait, regressive, two_motion
@@ -12,8 +10,11 @@ from learning.optimum import optimum
 from sim.gaits import Gait, two_motion_gait
 from sim.params import RobotParams
 
-#: The 4-segment comparison needs the 1296 x 1296 outcome table (~10 s of kinematics): opt in.
-SLOW = os.environ.get("WORMD_SLOW_TESTS") == "1"
+#: Four segments over every level but 20 deg: 625 x 625 outcomes (~5 s of kinematics, against
+#: ~20 s for the full 1296 x 1296 table). The levels hold both baselines and both exact optima
+#: of the full four-segment MDP (EXPERIMENTS.md: 20.15 mm/step, 239.7 mm/s), so the optimum over
+#: them is the full one.
+FOUR_LEVELS_DEG = (0.0, 40.0, 60.0, 80.0, 100.0)
 
 
 def test_six_segment_figures():
@@ -70,6 +71,22 @@ def test_the_optimum_is_never_below_a_baseline_for_three_working(n_segments, wor
     _check_optimum_bounds_baselines(GaitMDP(RobotParams(n_segments=n_segments), working))
 
 
-@pytest.mark.skipif(not SLOW, reason="~10 s of kinematics; set WORMD_SLOW_TESTS=1 to run")
 def test_the_optimum_is_never_below_a_baseline_for_four_segments():
-    _check_optimum_bounds_baselines(GaitMDP(RobotParams(n_segments=4)))
+    mdp = GaitMDP(RobotParams(n_segments=4), levels_deg=FOUR_LEVELS_DEG)
+    _check_optimum_bounds_baselines(mdp)
+    per_step = optimum(mdp, "mm_per_step")
+    per_s = optimum(mdp, "mm_per_s")
+    # The full four-segment MDP's exact optima, found over these levels; and strictly better
+    # than the two-motion gait (19.70 mm/step, 139.1 mm/s), so not a baseline handed back.
+    assert per_step.mm_per_step == pytest.approx(20.147, abs=0.001)
+    assert per_s.mm_per_s == pytest.approx(239.74, abs=0.01)
+    two, wave = baselines(mdp)
+    assert two.mm_per_step == pytest.approx(19.703, abs=0.001)
+    assert wave.mm_per_step == pytest.approx(9.996, abs=0.001)
+    # The same cycles scored on the MDP over all six levels (outcomes computed as visited, no
+    # table): the same speeds, so the smaller graph's edges are the full MDP's.
+    full = GaitMDP(RobotParams(n_segments=4), dense=False)
+    for found in (per_step, per_s):
+        angles = [mdp.describe_state(s) for s in found.cycle]
+        again = full.cycle_speed([full.state_of_angles(a) for a in angles])
+        assert again == pytest.approx((found.mm_per_step, found.mm_per_s), rel=1e-9)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import subprocess
 import sys
 import types
 from pathlib import Path
 
+import matplotlib.image
 import pytest
 
 from learning import cli
@@ -18,7 +18,6 @@ from learning.qlearning import train_q
 from learning.store import load
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-HAS_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
 QUICK_TRAIN = [
     "train",
     "--segments",
@@ -228,14 +227,19 @@ def test_compare_six_segments_has_no_optimum(capsys):
     assert "no exact optimum" in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not HAS_MATPLOTLIB, reason="matplotlib (the plot extra) is not installed")
-def test_plot_draws_the_learning_curve_and_the_angles(capsys, policy_file, tmp_path):
+def test_plot_draws_the_learning_curve_and_the_angles(capsys, policy_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("MPLBACKEND", "Agg")  # no display, whatever the machine has
     payload = run_json(capsys, ["plot", str(policy_file), "--out-dir", str(tmp_path / "figs")])
     files = [Path(f) for f in payload["files"]]
     assert [f.name for f in files] == ["q3-rewards.png", "q3-angles.png"]
+    assert sorted((tmp_path / "figs").iterdir()) == sorted(files)
     for f in files:
         assert f.read_bytes()[:8] == PNG_MAGIC
         assert f.stat().st_size > 5000
+        # A whole picture that decodes, at the size drawn (8 x 4.5 in at 120 dpi), not blank.
+        pixels = matplotlib.image.imread(f)
+        assert pixels.shape[:2] == (540, 960), f.name
+        assert pixels[..., :3].min() < 0.5 < pixels[..., :3].max(), f.name
 
 
 def test_plot_without_matplotlib_says_how_to_install_it(capsys, policy_file, tmp_path, monkeypatch):

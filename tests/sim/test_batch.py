@@ -20,6 +20,22 @@ from sim.params import PAPER_LEVELS_DEG, Course, RobotParams
 
 PARAMS = RobotParams()
 
+#: The Futaba RS601CR's rated no-load speed (its datasheet, and the paper): 0.17 s per 60 deg.
+RS601CR_S_PER_60DEG = 0.17
+
+
+def servo_time_s(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """How long each row's transition takes, from the servo's rated speed alone.
+
+    A servo's shaft sits at half its segment's angle (``sim/robot.py``: sign theta / 2 + offset), so
+    it turns half the segment's change, at its rated speed; the transition lasts until the servo
+    with the farthest to go has arrived. Angles outside the 0-110 deg range stop there.
+    """
+    segment_deg = np.abs(np.clip(goal, 0.0, 110.0) - np.clip(start, 0.0, 110.0))
+    shaft_deg = segment_deg.max(axis=1) / 2
+    seconds: np.ndarray = shaft_deg * (RS601CR_S_PER_60DEG / 60)
+    return seconds
+
 
 def scalar_transitions(
     params: RobotParams,
@@ -55,7 +71,8 @@ def test_batch_equals_scalar_between_the_paper_levels() -> None:
     moved, duration = transition_batch(start, goal, PARAMS)
     expected_moved, expected_duration = scalar_transitions(PARAMS, start, goal)
     np.testing.assert_allclose(moved, expected_moved, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(duration, expected_duration, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(duration, servo_time_s(start, goal), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(expected_duration, servo_time_s(start, goal), rtol=1e-12, atol=0)
     assert np.count_nonzero(np.abs(moved) > 1.0) > 30  # the comparison is not vacuous
 
 
@@ -67,7 +84,42 @@ def test_batch_equals_scalar_at_continuous_angles() -> None:
     moved, duration = transition_batch(start, goal, PARAMS)
     expected_moved, expected_duration = scalar_transitions(PARAMS, start, goal)
     np.testing.assert_allclose(moved, expected_moved, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(duration, expected_duration, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(duration, servo_time_s(start, goal), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(expected_duration, servo_time_s(start, goal), rtol=1e-12, atol=0)
+
+
+#: Hand-picked transitions (start, goal, limp segments) and their duration worked out by hand:
+#: the largest segment-angle change, halved (the servo shaft's turn), at 0.17 s per 60 deg.
+HAND_DURATIONS = [
+    ((0, 0, 0, 0, 0, 0), (100, 0, 0, 0, 0, 0), (), 50 * 0.17 / 60),  # one segment 0 -> 100
+    ((0, 20, 40, 60, 80, 100), (100, 80, 60, 40, 20, 0), (), 50 * 0.17 / 60),  # both ways
+    ((20, 20, 20, 20, 20, 20), (80, 40, 0, 20, 20, 20), (), 30 * 0.17 / 60),  # largest: 60
+    ((37.5, 10, 0, 0, 0, 0), (12.5, 15, 0, 0, 0, 0), (), 12.5 * 0.17 / 60),  # largest: 25
+    ((-10, 0, 0, 0, 0, 0), (120, 0, 0, 0, 0, 0), (), 55 * 0.17 / 60),  # stops at 0 and 110
+    ((0, 0, 0, 0, 0, 0), (20, 20, 100, 20, 20, 20), (2,), 10 * 0.17 / 60),  # the limp one stays
+    ((60, 60, 60, 60, 60, 60), (60, 60, 60, 60, 60, 60), (), 0.0),  # nothing moves
+]
+
+
+def test_durations_worked_out_by_hand_from_the_servo_speed() -> None:
+    assert PARAMS.servo.speed_s_per_60deg == RS601CR_S_PER_60DEG  # the hand figures' servo
+    start = np.array([row[0] for row in HAND_DURATIONS], dtype=np.float64)
+    goal = np.array([row[1] for row in HAND_DURATIONS], dtype=np.float64)
+    limp = np.zeros(start.shape, dtype=bool)
+    for r, row in enumerate(HAND_DURATIONS):
+        limp[r, list(row[2])] = True
+    expected = np.array([row[3] for row in HAND_DURATIONS])
+    _, duration = transition_batch(start, goal, PARAMS, limp=limp)
+    np.testing.assert_allclose(duration, expected, rtol=1e-12, atol=0)
+    _, scalar = scalar_transitions(PARAMS, start, goal, limp=limp)
+    np.testing.assert_allclose(scalar, expected, rtol=1e-12, atol=0)
+    # A servo twice as slow takes twice as long.
+    slow = dataclasses.replace(
+        PARAMS, servo=dataclasses.replace(PARAMS.servo, speed_s_per_60deg=0.34)
+    )
+    np.testing.assert_allclose(
+        transition_batch(start, goal, slow, limp=limp)[1], 2 * expected, rtol=1e-12, atol=0
+    )
 
 
 def test_batch_equals_scalar_with_limp_segments_and_torque_caps() -> None:
