@@ -12,13 +12,27 @@ JSON object on stdout (a line per scenario on stderr). Each scenario runs ``worm
   stuck servo's from the fault's onset, whatever the gait was doing; ``overheat_detect_s_max``: an
   overheating servo's in seconds from the onset of the extra heat, so with the heating up;
 * ``detect_steps_max``: the slowest detection of a broken link or a weak servo, in gait steps;
-* ``misattributed``: detections naming a segment no fault was put on; ``false_positives`` the
-  same over the scenarios that inject only harmless faults or none;
+* a run that named no segment has no latency: these maxima are then null (no finite worst case
+  exists), ``..._of_detected`` give the worst over the runs that did detect, and
+  ``missed_detections`` counts every expected segment a run did not name (``missed`` lists them);
+* ``misattributed``: detections naming a segment no fault was put on, or coming before their
+  segment's fault began; ``false_positives``: every detection in the scenarios that inject only
+  harmless faults or none;
 * ``resume_s_max_cold`` / ``resume_s_max_stored``: from detection to walking again without and
   with a stored gait (a second run of the dead-middle scenario on the state the first left);
-* ``speed_fraction_k3`` / ``_k4``: the relearned gait's model speed over the exact optimum for
-  that working set (three-fail, two-fail); ``k5_speed_vs_best_baseline``: over the faster of the
-  two-motion gait and the regressive wave for those five segments (the dead-* scenarios);
+  without one, the learning worker's wall time;
+* the relearning runs, each judged apart from what it kept (the daemon keeps the faster in the
+  model of the learner's own gait and the reference gaits, so the kept gait is never below the
+  references whatever the learner did): ``learned_fraction_k3`` / ``_k4``, the learner's own
+  gait's model speed over the exact optimum for that working set, the lowest over the runs with
+  three or four working segments (three-fail, two-fail); ``learned_k5_vs_best_baseline``, over
+  the faster of the two-motion gait and the regressive wave for the five segments left (dead-*,
+  the first failure of the others); ``kept_fraction_k3`` / ``_k4`` and
+  ``kept_k5_vs_best_baseline``, the same of the gait kept; ``learner_beat_reference``, in how many
+  runs of how many the learner's own gait was faster than the better reference; ``kept_counts``;
+  ``relearnings``, each run's figures;
+* ``targets``: each figure's target, its value and whether it is met (``TARGETS``; a null value
+  meets none), and ``targets_met`` of ``targets_run``;
 * ``refinement``: for the ``refine-*`` scenarios (the onboard model says 250 mm, the pipe is
   narrower or wider), the true speed right after resuming and over the last 20 s, and the gait
   switches, trials and exploring excursions of the online refinement;

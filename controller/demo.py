@@ -127,11 +127,15 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
                 if walking_again is None:
                     print("  the robot did not walk on within 90 s")
                     return 1
-                learning = now["learning"] or {}
+                resume = (now["resumes"] or [{}])[-1]
+                kept = resume.get("kept")
+                if resume.get("reference"):
+                    kept = f"{kept}, {resume['reference']}"
                 print(
                     f"  walking again after {walking_again:.1f} s with {now['gait']['name']} "
-                    f"(kept: {learning.get('source')}, {learning.get('mm_per_step')} mm/step in "
-                    "the model)"
+                    f"(kept: {kept}; in the model the learner's own gait makes "
+                    f"{resume.get('learned_mm_per_step')} mm/step, the kept one "
+                    f"{resume.get('kept_mm_per_step')})"
                 )
                 figures.update(
                     segment=detected["segment"] if detected else None,

@@ -1,6 +1,5 @@
 # three-fail: shipped scenario (see sim/scenario.py for the format). The later faults come at
-# gait steps: after a relearning, a time on the shared clock would land at a step that depends
-# on how long the learning took on this machine (the clock runs on meanwhile).
+# gait steps (each a given number of steps into the walk, whatever the relearning runs before it).
 name: three-fail
 seed: 0
 segments: 6

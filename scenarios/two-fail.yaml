@@ -1,6 +1,5 @@
 # two-fail: shipped scenario (see sim/scenario.py for the format). The second fault comes at a
-# gait step: after a relearning, a time on the shared clock would land at a step that depends on
-# how long the learning took on this machine (the clock runs on meanwhile).
+# gait step (a given number of steps into the walk, whatever the relearning run before it).
 name: two-fail
 seed: 0
 segments: 6

@@ -11,8 +11,12 @@ after its first cycle until ``walk``, so the walk begins on the same cycle). The
 daemon through its socket (``walk``), polls ``status``, and writes one JSON result per scenario
 (``--out``, default the current directory): detection latency in cycles and seconds, the segment
 named, the time from detection to walking again, the true speed before and after (from the
-simulator's position report), the relearned gait's model speed as a fraction of the exact
-optimum where that is computable (k <= 4), false positives, and whether the expectations held.
+simulator's position report), each relearning run's gait as the daemon kept it (``kept``:
+``learned``, ``reference``, ``stored``, ``refined``) with the learner's own gait's model speed
+apart from the kept one's, both against the better reference gait and, where it is computable
+(k <= 4), the exact optimum (``relearnings``), false positives, and whether the expectations
+held. On the shared clock a relearning run takes a fixed time (``LOCKSTEP_LEARN_S`` of
+``controller.runtime``); its wall time is reported apart (``learn_wall_s``).
 
 A scenario::
 
@@ -41,9 +45,9 @@ counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first st
 the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from its
 onset, or to the end without it. A run lasts ``duration_s``, and longer if need be: until every
 fault has come to pass and been walked with for a while, and after the last resume long enough to
-measure the speed after (``SETTLE_S`` + ``AFTER_S``). A fault after a relearning is best given at a
-step: the shared clock runs on at the machine's pace while a gait is learned, so a time there lands
-at a step that depends on the machine. Time faults go to the simulator in its fault file
+measure the speed after (``SETTLE_S`` + ``AFTER_S``). On the shared clock a relearning run takes a
+fixed time whatever the machine's pace, so a fault after one lands at the same step by time or by
+step. Time faults go to the simulator in its fault file
 (``--faults``); it starts and clears them itself on its clock. Step faults: the simulator cannot
 see gait steps, and the harness injecting when its ``status`` polls show the step would land a step
 or two late, by how fast the machine is. So the simulator serves a control socket (``--control``,
@@ -59,7 +63,10 @@ The result's ``faults`` lists every fault with its resolved onset (``onset_cycle
 also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when it went in (a whole
 number of periods: the goal packets so far, one per cycle, so the onset cycle itself; other long
 writes, torque on or off, do not move that clock). Detection latencies count from the onset of the
-fault on the segment named (``latency_steps``: the steps that ended after it, up to the verdict).
+fault on the segment named (``latency_steps``: the steps that ended after it, up to the verdict);
+a verdict before that onset (``early``) is a false positive, and a latency expectation
+(``detect_cycles_max``, ``detect_steps_max``) fails for an expected segment no verdict named and
+for a verdict whose latency is unknown.
 Some faults cannot be seen from their onset: an overheating servo fails when it cuts out at its
 temperature limit, and a stuck servo that is not asked to move holds still like a healthy one. For
 those two, ``shown_cycle`` is the first cycle from the onset in which the simulator's report shows

@@ -54,7 +54,6 @@ def test_q_learning_goes_to_train_q(three, monkeypatch):
 
 
 def test_q_learning_really_trains(three):
-    pytest.importorskip("learning.qlearning")
     config = TrainConfig(algorithm="q-learning", trials=50, steps=20, alpha=0.7, gamma=0.4)
     result = train(three, config)
     assert result.config.algorithm == "q-learning"
