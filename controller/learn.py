@@ -47,28 +47,60 @@ PROGRESS_INTERVAL_S = 0.5
 
 #: The relearning budget (trials, steps per trial) per number of working segments: a few seconds
 #: of learning on the robot's computer (the full benchmark budgets take 3-30 s); the result is
-#: never worse than the reference gaits, see ``learn_in_worker``.
+#: never worse than the reference gaits, see ``learn_in_worker``. ``bench/relearn.py`` measures
+#: the learner's own gait on the fault scenarios' working sets against the exact optimum (3 and 4
+#: working) or the faster reference gait (5).
 RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
     3: (3000, 40),
-    4: (4000, 80),
-    5: (5000, 140),
-    6: (10_000, 140),
-}
-
-
-#: The budget when relearning starts warm (``learning.warm``: from the policy or the gait the robot
-#: walked before this failure): up to four working segments half the cold one does as well, as
-#: measured for the working sets of one and two failures (see EXPERIMENTS.md).
-WARM_RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
-    3: (1500, 40),
     4: (2000, 80),
     5: (5000, 140),
     6: (10_000, 140),
 }
 
 
-#: Episodes run side by side when relearning (at least; ``recommended_parallel_episodes``).
-RELEARN_PARALLEL = 64
+#: The budget when relearning starts warm (``learning.warm``: from the policy or the gait the robot
+#: walked before this failure): the learner searches around a known gait, so a fraction of the
+#: cold budget does. ``bench/relearn.py``, seeds 0-4: 1000 trials x 80 steps reach the optimum of
+#: both four-segment sets of the scenarios in 9 of 10 runs (the other 0.97 of it), 3000 x 80 the
+#: 29.8-30.0 mm/step gaits (above the two-motion gait) on the five-segment sets but the dead
+#: tail's, in 2.2-4.0 s each. With the tail dead the six-segment gait laid onto segments 1-5 does
+#: not walk (segment 1 must learn to press where it was released), and with the warm deviation no
+#: budget tried (up to 5000 x 140) takes the learner past a 0.81 gait: a reference gait is kept.
+WARM_RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
+    3: (1500, 40),
+    4: (1000, 80),
+    5: (3000, 80),
+    6: (10_000, 140),
+}
+
+
+#: Episodes run side by side when relearning, per number of working segments (any other count:
+#: ``recommended_parallel_episodes``). Wider rounds cost fewer numpy calls per trial but update
+#: each state once per step from the mean of more episodes; on the warm five-segment budget 1024
+#: left the gait of segments 0, 2-5 at 0.954 of the two-motion gait in two seeds of three, 512 at
+#: 1.009 in all.
+RELEARN_PARALLEL: dict[int, int] = {3: 64, 4: 64, 5: 512, 6: 1024}
+
+
+#: The learning rates (alpha, gamma) of a relearning run per number of working segments (the
+#: paper's six-segment ones, ``DEFAULT_ALPHA`` and ``DEFAULT_GAMMA``, for any other count): up to
+#: five the three- and four-segment benchmark's (``bench/learning.py``). On the scenarios'
+#: working sets, seeds 0-2, cold: five segments, 5000 x 140 with 1024 side by side, at or above
+#: the faster reference gait in 11 of 12 runs against 3 of 12 with 0.4 and 0.7; four segments
+#: the optimum in 6 of 6 runs of 2000 x 80 against 3 of 6 runs of 4000 x 80.
+RELEARN_RATES: dict[int, tuple[float, float]] = {
+    3: (0.6, 0.9),
+    4: (0.6, 0.9),
+    5: (0.6, 0.9),
+}
+
+
+def relearn_parallel(working_segments: int) -> int:
+    """Episodes run side by side when relearning over ``working_segments``."""
+    from learning.training import recommended_parallel_episodes  # noqa: PLC0415
+
+    width = RELEARN_PARALLEL.get(working_segments)
+    return recommended_parallel_episodes(working_segments) if width is None else width
 
 
 def relearn_budget(working_segments: int, warm: bool = False) -> tuple[int, int]:
@@ -98,24 +130,40 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
     from learning.warm import gait_policy, project_policy  # noqa: PLC0415
 
     passed_over: list[str] = []
+    tables: dict[str, Any] | None = None
+    source: str | None = None
     if warm.policy_path is not None:
         try:
             stored = load(warm.policy_path)
-            return (
-                project_policy(stored.make_mdp(), stored.factored_tables(), mdp),
-                f"policy {Path(warm.policy_path).stem}",
-                passed_over,
-            )
+            tables = project_policy(stored.make_mdp(), stored.factored_tables(), mdp)
+            source = f"policy {Path(warm.policy_path).stem}"
         except Exception as exc:  # a file that cannot serve: the gait still can
             passed_over.append(f"policy {warm.policy_path}: {exc}")
-    try:
-        from sim.gaits import Gait  # noqa: PLC0415
+    if tables is None:
+        try:
+            from sim.gaits import Gait  # noqa: PLC0415
 
-        cycle = mdp.gait_states(Gait(warm.gait_name, warm.cycle_deg))
-        return gait_policy(mdp, cycle), f"gait {warm.gait_name}", passed_over
-    except ValueError as exc:
-        passed_over.append(f"gait {warm.gait_name}: {exc}")
-    return None, None, passed_over
+            cycle = mdp.gait_states(Gait(warm.gait_name, warm.cycle_deg))
+            tables, source = gait_policy(mdp, cycle), f"gait {warm.gait_name}"
+        except ValueError as exc:
+            passed_over.append(f"gait {warm.gait_name}: {exc}")
+    if tables is not None:
+        # what the robot knew may walk slower over the segments left than a reference gait laid
+        # onto them (the six-segment gait loses its tail's press when the tail fails): the
+        # learner starts from the fastest
+        from learning.baselines import baselines  # noqa: PLC0415
+        from learning.policy import follow, greedy_actions  # noqa: PLC0415
+
+        _path, cycle = follow(greedy_actions("actor-critic-factored", tables, mdp), 1)
+        walks = mdp.cycle_speed(cycle)[0]
+        best = max(baselines(mdp), key=lambda baseline: baseline.mm_per_step)
+        if best.mm_per_step > walks:
+            passed_over.append(
+                f"{source}: walks {walks:.2f} mm/step over these segments, the "
+                f"{best.name} gait {best.mm_per_step:.2f}"
+            )
+            tables, source = gait_policy(mdp, list(best.cycle)), f"gait {best.name}"
+    return tables, source, passed_over
 
 
 def mask_name(working: Sequence[int]) -> str:
@@ -157,19 +205,22 @@ def learn_in_worker(
 
     mdp = GaitMDP(params, working, dense=False)  # only the transitions visited: quick starts
     initial, warm_source, passed_over = (None, None, []) if warm is None else warm_tables(mdp, warm)
+    alpha, gamma = (
+        RELEARN_RATES.get(len(working), (DEFAULT_ALPHA, DEFAULT_GAMMA))
+        if keep_best
+        else (DEFAULT_ALPHA, DEFAULT_GAMMA)
+    )
     config = TrainConfig(
         algorithm="actor-critic-factored",
         trials=trials,
         steps=steps,
-        alpha=DEFAULT_ALPHA,
-        gamma=DEFAULT_GAMMA,
+        alpha=alpha,
+        gamma=gamma,
         seed=seed,
         sigma_init=None if initial is None else WARM_SIGMA_INIT,
-        # relearning is short: wide lockstep rounds (fewer numpy calls); a worse gait than the
-        # references is not kept anyway
-        parallel_episodes=max(
-            RELEARN_PARALLEL if keep_best else 1, recommended_parallel_episodes(len(working))
-        ),
+        parallel_episodes=relearn_parallel(len(working))
+        if keep_best
+        else recommended_parallel_episodes(len(working)),
     )
     result = train(mdp, config, progress, initial=initial)
     per_step, per_s = mdp.cycle_speed(result.greedy_cycle)

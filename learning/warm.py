@@ -3,10 +3,15 @@
 When a segment fails the daemon relearns over the segments left. It need not start from nothing:
 
 * ``project_policy``: a policy learned for a larger working set (the one the robot walked with
-  before this failure) is projected onto the smaller one. A state of the new set is the old
-  state with the newly failed segments at their rest level; its actor means (for the segments
-  that still work) and its critic value are taken from there. The newly failed segments rest
-  limp in both models, so the projected state is physically the nearest the old model knew.
+  before this failure) is projected onto the smaller one. A state of the new set stands for the
+  old states that agree with it on the segments that still work, one per level of the newly
+  failed segments; its actor means (for the segments that still work) and its critic value are
+  taken from the one of them the old critic valued most (ties: the failed segments at their rest
+  level). The old learner knows its policy only where it went, along its gait, and there the
+  segments that have now failed were moving: the state with them at rest, physically the nearest
+  (they rest limp in the new model), is mostly one it never learned in (on the three-fail
+  scenario's last failure its policy stood still or crawled at 0.3 of the optimum in two seeds
+  of three, where the most valued one walks the optimum in all three, ``bench/relearn.py``).
 * ``gait_policy``: a gait without tables (a reference gait, or one kept because it beat the
   learner) becomes a policy: every state heads for the successor of the gait state nearest to
   it (fewest level changes, ties to the earlier gait step), so from anywhere the greedy walk
@@ -20,6 +25,7 @@ as good as the gait it started from (``learn_in_worker`` keeps the best of the c
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -65,10 +71,22 @@ def project_policy(
         )
     states = np.arange(new.n_states, dtype=np.int64)
     new_levels = new.levels_array(states)
-    old_levels = np.full((new.n_states, old.k), _rest_level(old), dtype=np.int64)
     columns = [old.working.index(segment) for segment in new.working]
-    old_levels[:, columns] = new_levels
-    old_states = old_levels @ (old.n_levels ** np.arange(old.k, dtype=np.int64))
+    failed = [j for j, segment in enumerate(old.working) if segment not in new.working]
+    powers = old.n_levels ** np.arange(old.k, dtype=np.int64)
+    # the failed segments' level combinations, all at rest first (argmax takes the first best)
+    rest = _rest_level(old)
+    combos = np.array(
+        list(itertools.product(range(old.n_levels), repeat=len(failed))), dtype=np.int64
+    ).reshape(old.n_levels ** len(failed), len(failed))
+    at_rest = (combos == rest).all(axis=1)
+    combos = np.concatenate((combos[at_rest], combos[~at_rest]))
+    old_levels = np.empty((new.n_states, len(combos), old.k), dtype=np.int64)
+    old_levels[:, :, columns] = new_levels[:, None, :]
+    old_levels[:, :, failed] = combos[None, :, :]
+    candidates = old_levels @ powers  # (S_new, combinations)
+    best = np.argmax(value[candidates], axis=1)
+    old_states = candidates[states, best]
     return {
         "mean": mean[old_states][:, columns].copy(),
         "value": value[old_states].copy(),

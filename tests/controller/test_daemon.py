@@ -432,7 +432,8 @@ async def wait_for_state(path: Path, wanted: str, timeout_s: float = 60.0) -> An
 
 async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short_dir):
     robot = robot_on()
-    config = make_config(short_dir, "e2e-relearn", **QUICK_RELEARN)
+    # the relearning budget the daemon uses by default (warm: a few seconds)
+    config = make_config(short_dir, "e2e-relearn")
     async with running(config, robot) as (path, _task):
         await walk_for(path, 1.0)
         await call(path, "fault", action="inject", segment=2, kind="dead")
@@ -443,15 +444,22 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
         status = await wait_for_state(path, "walking", 60.0)
         assert status["gait"]["name"] == "learned-01345"
         (resume,) = status["resumes"]
-        assert resume["kept"] in ("learned", "reference")
         assert status["failures"][0]["at_s"] < resume["at_s"] < 120.0  # since the start
-        # a short run keeps the fastest of its gait and the reference gaits over segments 0-1,3-5
-        assert status["learning"]["mm_per_step"] >= max(
-            status["learning"]["candidates_mm_per_step"].values()
-        )
-        before = robot.true_position_mm
+        # the learner's own gait, not only the kept one: faster in the model than the better of
+        # the reference gaits laid onto segments 0-1,3-5 (29.53 mm/step, the two-motion gait,
+        # which the warm start begins from: a learner that learned nothing would stay on it), so
+        # it is the one kept and walked
+        references = resume["references_mm_per_step"]
+        assert max(references.values()) == pytest.approx(29.53, abs=0.01)
+        assert resume["learned_mm_per_step"] > max(references.values()), resume
+        assert resume["kept"] == "learned" and resume["reference"] is None
+        assert resume["kept_mm_per_step"] == resume["learned_mm_per_step"]
+        # and walking it the simulated robot crawls forward by what the model says a step makes
+        before, steps_before = robot.true_position_mm, status["gait"]["step"]
         await asyncio.sleep(2.0)
-        assert robot.true_position_mm > before + 20.0  # crawling on with five segments
+        steps = (await call(path, "status"))["gait"]["step"] - steps_before
+        moved_mm = robot.true_position_mm - before
+        assert steps >= 4 and moved_mm >= 0.8 * steps * resume["learned_mm_per_step"]
         # the relearning run started from the gait walked before (warm), and the learned
         # tables keep learning from the measured steps
         assert status["learning"]["warm_start"] == "gait two-motion"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -21,7 +23,7 @@ pytestmark = pytest.mark.timeout(120)
 FACTORED = "actor-critic-factored"
 
 
-def test_projection_takes_each_state_from_the_old_state_with_the_failed_segment_at_rest():
+def test_projection_takes_each_state_from_the_old_state_the_old_critic_valued_most():
     params = RobotParams(n_segments=4)
     old = GaitMDP(params, (0, 1, 2, 3), dense=False)
     rng = np.random.default_rng(0)
@@ -34,9 +36,17 @@ def test_projection_takes_each_state_from_the_old_state_with_the_failed_segment_
     assert tables["mean"].shape == (new.n_states, 3)
     for state in (0, 7, 100, new.n_states - 1):
         a, b, d = new.levels_of(state)
-        source = old.state_of([a, b, 0, d])  # segment 2 rests at level 0 (0 deg)
+        # the old states that agree on segments 0, 1 and 3: one per level of segment 2
+        candidates = [old.state_of([a, b, level, d]) for level in range(old.n_levels)]
+        source = max(candidates, key=lambda s: arrays["value"][s])
         np.testing.assert_array_equal(tables["mean"][state], arrays["mean"][source][[0, 1, 3]])
         assert tables["value"][state] == arrays["value"][source]
+    # where the old critic cannot tell them apart, the failed segment at rest (level 0, 0 deg)
+    flat = project_policy(old, arrays | {"value": np.zeros(old.n_states)}, new)
+    for state in (0, 7, 100, new.n_states - 1):
+        a, b, d = new.levels_of(state)
+        source = old.state_of([a, b, 0, d])
+        np.testing.assert_array_equal(flat["mean"][state], arrays["mean"][source][[0, 1, 3]])
     with pytest.raises(ValueError, match="were not in it"):
         project_policy(new, tables, old)
     with pytest.raises(ValueError, match="expected factored tables"):
@@ -82,16 +92,38 @@ def test_warm_tables_prefer_the_policy_then_the_gait_then_nothing(tmp_path):
     params = RobotParams()
     old = GaitMDP(params, (0, 1, 2, 3), dense=False)
     result = train(old, TrainConfig(algorithm=FACTORED, trials=64, steps=10, parallel_episodes=64))
-    policy = save_result(tmp_path / "learned-0123.npz", old, result)
     gait_file = save_gait(tmp_path / "gait.npz", old, list(two_motion(old).cycle), "g")
     new = GaitMDP(params, (0, 1, 3), dense=False)
     steps = tuple(tuple(old.describe_state(s)) for s in two_motion(old).cycle)
 
-    tables, source, passed = warm_tables(new, WarmStart("learned-0123", steps, str(policy)))
+    # a policy that walks the optimum over the segments left (segment 2 resting) is kept
+    best = list(optimum(GaitMDP(params, (0, 1, 3))).cycle)
+    lifted = [old.state_of([*new.levels_of(s)[:2], 0, new.levels_of(s)[2]]) for s in best]
+    good = save_result(
+        tmp_path / "learned-0123.npz",
+        old,
+        dataclasses.replace(result, arrays=gait_policy(old, lifted)),
+    )
+    tables, source, passed = warm_tables(new, WarmStart("learned-0123", steps, str(good)))
     assert source == "policy learned-0123" and passed == []
     assert tables is not None
-    np.testing.assert_array_equal(tables["mean"], project_policy(old, result.arrays, new)["mean"])
+    np.testing.assert_array_equal(
+        tables["mean"], project_policy(old, gait_policy(old, lifted), new)["mean"]
+    )
 
+    # one that walks slower there than a reference gait laid onto them gives way to it
+    slow = save_result(tmp_path / "slow-0123.npz", old, result)
+    tables, source, passed = warm_tables(new, WarmStart("slow-0123", steps, str(slow)))
+    projected = project_policy(old, result.arrays, new)
+    walks = new.cycle_speed(follow(greedy_actions(FACTORED, projected, new), 1)[1])[0]
+    assert walks < two_motion(new).mm_per_step  # the 64-trial learner's, projected
+    assert source == "gait two-motion" and passed[0].startswith("policy slow-0123: walks")
+    assert tables is not None
+    np.testing.assert_array_equal(
+        tables["mean"], gait_policy(new, list(two_motion(new).cycle))["mean"]
+    )
+
+    # a gait file is no policy: the gait it was started from is (two-motion here, the fastest)
     tables, source, passed = warm_tables(new, WarmStart("g", steps, str(gait_file)))
     assert source == "gait g" and "holds a gait" in passed[0]
 
