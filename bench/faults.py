@@ -128,6 +128,17 @@ TARGETS: dict[str, tuple[str, float]] = {
 }
 
 
+def expected_segments(run: dict[str, Any]) -> list[int]:
+    """The segments the run's scenario expects verdicts on (``detected_segments``; not given:
+    the segments a fault was put on)."""
+    expected = run.get("expected_segments")
+    return list(run.get("faulted_segments") or [] if expected is None else expected)
+
+
+def expects_detection(run: dict[str, Any]) -> bool:
+    return bool(expected_segments(run))
+
+
 def first_detection(run: dict[str, Any]) -> dict[str, Any] | None:
     return run["detections"][0] if run["detections"] else None
 
@@ -162,11 +173,13 @@ def summarise(
     missed = [
         f"{name}: segment {segment}"
         for name, r in judged.items()
-        for segment in r.get("expected_segments") or []
+        for segment in expected_segments(r)
         if segment not in r["segments_named"]
     ]
-    cycle_runs = runs(CYCLE_KINDS)
-    step_runs = runs(STEP_KINDS)
+    # the runs whose fault is to be found (a stuck servo in an end segment is harmless there:
+    # its scenario expects no detection, and has no latency)
+    cycle_runs = {n: r for n, r in runs(CYCLE_KINDS).items() if expects_detection(r)}
+    step_runs = {n: r for n, r in runs(STEP_KINDS).items() if expects_detection(r)}
     cycle_firsts = [first_detection(r) for r in cycle_runs.values()]
     step_firsts = [first_detection(r) for r in step_runs.values()]
     cycles: list[float | None] = [cycles_latency(d) for d in cycle_firsts if d is not None]
@@ -175,13 +188,13 @@ def summarise(
     report["detect_cycles_max_of_detected"] = max(
         (c for c in cycles if c is not None), default=None
     )
-    stuck = [first_detection(r) for r in runs(("stuck",)).values()]
+    stuck = [first_detection(r) for n, r in cycle_runs.items() if n.startswith("stuck")]
     report["stuck_detect_cycles_max_from_onset"] = worst(
         [d["latency_cycles"] for d in stuck if d is not None], stuck.count(None)
     )
     report["detect_steps_max"] = worst(steps, step_firsts.count(None))
     report["detect_steps_max_of_detected"] = max((s for s in steps if s is not None), default=None)
-    heat = [first_detection(r) for r in runs(("overheating",)).values()]
+    heat = [first_detection(r) for n, r in cycle_runs.items() if n.startswith("overheating")]
     report["overheat_detect_s_max"] = worst(
         [d["latency_s"] for d in heat if d is not None], heat.count(None)
     )

@@ -103,6 +103,24 @@ def test_a_missed_detection_fails_the_latency_target_and_is_counted():
     assert not target(report, "detect_cycles_max") and not target(report, "missed_detections")
 
 
+def test_a_run_that_expects_no_verdict_is_no_missed_detection():
+    # a stuck servo in an end segment is harmless there: the scenario expects no verdict
+    report = faults.summarise(
+        {
+            "stuck-head": result([], expected=[]),
+            "stuck-middle": result([detection(cycles=2)], [2]),
+        },
+        {"stuck-head+1": result([], expected=[])},
+    )
+    assert report["detect_cycles_max"] == 2 and report["missed_detections"] == 0
+    assert report["stuck_detect_cycles_max_from_onset"] == 2
+    assert target(report, "detect_cycles_max")
+    # but one whose scenario names no expectation is held to its faulted segments
+    unnamed = result([], expected=None) | {"faulted_segments": [2]}
+    held = faults.summarise({"dead-middle": unnamed}, {})
+    assert held["detect_cycles_max"] is None and held["missed"] == ["dead-middle: segment 2"]
+
+
 def test_an_unknown_latency_is_no_worst_case():
     report = faults.summarise({"weak-tail": result([detection(steps=None)], [0])}, {})
     assert report["detect_steps_max"] is None and not target(report, "detect_steps_max")
