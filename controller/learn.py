@@ -59,13 +59,11 @@ RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
 
 
 #: The budget when relearning starts warm (``learning.warm``: from the policy or the gait the robot
-#: walked before this failure): the learner searches around a known gait, so a fraction of the
-#: cold budget does. ``bench/relearn.py``, seeds 0-4: 1000 trials x 80 steps reach the optimum of
-#: both four-segment sets of the scenarios in 9 of 10 runs (the other 0.97 of it), 3000 x 80 the
-#: 29.8-30.0 mm/step gaits (above the two-motion gait) on the five-segment sets but the dead
-#: tail's, in 2.2-4.0 s each. With the tail dead the six-segment gait laid onto segments 1-5 does
-#: not walk (segment 1 must learn to press where it was released), and with the warm deviation no
-#: budget tried (up to 5000 x 140) takes the learner past a 0.81 gait: a reference gait is kept.
+#: walked before this failure, or a reference gait when that walks faster, ``warm_tables``): the
+#: learner searches around a known gait, so a fraction of the cold budget does.
+#: ``bench/relearn.py``, seeds 0-4: the exact optimum on the scenarios' three- and four-segment
+#: sets and 1.008-1.016 of the faster reference on the five-segment ones, in at most 4.2 s each
+#: (EXPERIMENTS.md, section 5).
 WARM_RELEARN_BUDGETS: dict[int, tuple[int, int]] = {
     3: (1500, 40),
     4: (1000, 80),
