@@ -131,11 +131,16 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
                 kept = resume.get("kept")
                 if resume.get("reference"):
                     kept = f"{kept}, {resume['reference']}"
+                learned, kept_mm = resume.get("learned_mm_per_step"), resume.get("kept_mm_per_step")
+                figures_text = (
+                    ""
+                    if learned is None or kept_mm is None
+                    else f"; in the model the learner's own gait makes {learned:.2f} mm/step, "
+                    f"the kept one {kept_mm:.2f}"
+                )
                 print(
                     f"  walking again after {walking_again:.1f} s with {now['gait']['name']} "
-                    f"(kept: {kept}; in the model the learner's own gait makes "
-                    f"{resume.get('learned_mm_per_step')} mm/step, the kept one "
-                    f"{resume.get('kept_mm_per_step')})"
+                    f"(kept: {kept}{figures_text})"
                 )
                 figures.update(
                     segment=detected["segment"] if detected else None,
