@@ -454,12 +454,14 @@ async def test_a_failed_segment_is_relearned_around_and_the_robot_walks_on(short
         assert resume["learned_mm_per_step"] > max(references.values()), resume
         assert resume["kept"] == "learned" and resume["reference"] is None
         assert resume["kept_mm_per_step"] == resume["learned_mm_per_step"]
-        # and walking it the simulated robot crawls forward by what the model says a step makes
-        before, steps_before = robot.true_position_mm, status["gait"]["step"]
-        await asyncio.sleep(2.0)
+        # and walking it the simulated robot crawls forward by about what the model says a step
+        # makes (0.93-0.98 of it measured; a step under way at either end blurs the count)
+        steps_before = (await call(path, "status"))["gait"]["step"]
+        before = robot.true_position_mm
+        await asyncio.sleep(3.0)
         steps = (await call(path, "status"))["gait"]["step"] - steps_before
         moved_mm = robot.true_position_mm - before
-        assert steps >= 4 and moved_mm >= 0.8 * steps * resume["learned_mm_per_step"]
+        assert steps >= 4 and moved_mm >= 0.7 * steps * resume["learned_mm_per_step"]
         # the relearning run started from the gait walked before (warm), and the learned
         # tables keep learning from the measured steps
         assert status["learning"]["warm_start"] == "gait two-motion"
