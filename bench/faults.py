@@ -56,6 +56,7 @@ import json
 import shutil
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -128,15 +129,8 @@ TARGETS: dict[str, tuple[str, float]] = {
 }
 
 
-def expected_segments(run: dict[str, Any]) -> list[int]:
-    """The segments the run's scenario expects verdicts on (``detected_segments``; not given:
-    the segments a fault was put on)."""
-    expected = run.get("expected_segments")
-    return list(run.get("faulted_segments") or [] if expected is None else expected)
-
-
 def expects_detection(run: dict[str, Any]) -> bool:
-    return bool(expected_segments(run))
+    return bool(scenario.expected_segments(run))
 
 
 def first_detection(run: dict[str, Any]) -> dict[str, Any] | None:
@@ -150,12 +144,18 @@ def cycles_latency(detection: dict[str, Any]) -> int | None:
     return None if value is None else int(value)
 
 
-def worst(values: list[float | None], missed: int = 0) -> float | None:
-    """The largest of ``values``; None when one is unknown or a detection was missed (no
-    finite worst case exists then), or when there are none."""
-    if missed or not values or any(v is None for v in values):
-        return None
-    return max(v for v in values if v is not None)
+def worst(
+    firsts: list[dict[str, Any] | None], latency: Callable[[dict[str, Any]], float | None]
+) -> tuple[float | None, float | None]:
+    """The largest ``latency`` of the runs' first detections (None where a run detected
+    nothing): (over every run, None when one missed its detection or its latency is unknown:
+    no finite worst case exists then; over the runs that detected, None where none did)."""
+    values = [latency(d) for d in firsts if d is not None]
+    known = [v for v in values if v is not None]
+    detected = max(known, default=None)
+    if None in firsts or len(known) < len(values) or not values:
+        return None, detected
+    return detected, detected
 
 
 def summarise(
@@ -173,31 +173,29 @@ def summarise(
     missed = [
         f"{name}: segment {segment}"
         for name, r in judged.items()
-        for segment in expected_segments(r)
+        for segment in scenario.expected_segments(r)
         if segment not in r["segments_named"]
     ]
     # the runs whose fault is to be found (a stuck servo in an end segment is harmless there:
     # its scenario expects no detection, and has no latency)
     cycle_runs = {n: r for n, r in runs(CYCLE_KINDS).items() if expects_detection(r)}
     step_runs = {n: r for n, r in runs(STEP_KINDS).items() if expects_detection(r)}
-    cycle_firsts = [first_detection(r) for r in cycle_runs.values()]
-    step_firsts = [first_detection(r) for r in step_runs.values()]
-    cycles: list[float | None] = [cycles_latency(d) for d in cycle_firsts if d is not None]
-    steps: list[float | None] = [d["latency_steps"] for d in step_firsts if d is not None]
-    report["detect_cycles_max"] = worst(cycles, cycle_firsts.count(None))
-    report["detect_cycles_max_of_detected"] = max(
-        (c for c in cycles if c is not None), default=None
+
+    def firsts(chosen: dict[str, dict[str, Any]], prefix: str = "") -> list[dict[str, Any] | None]:
+        return [first_detection(r) for n, r in chosen.items() if n.startswith(prefix)]
+
+    report["detect_cycles_max"], report["detect_cycles_max_of_detected"] = worst(
+        firsts(cycle_runs), cycles_latency
     )
-    stuck = [first_detection(r) for n, r in cycle_runs.items() if n.startswith("stuck")]
     report["stuck_detect_cycles_max_from_onset"] = worst(
-        [d["latency_cycles"] for d in stuck if d is not None], stuck.count(None)
+        firsts(cycle_runs, "stuck"), lambda d: d["latency_cycles"]
+    )[0]
+    report["detect_steps_max"], report["detect_steps_max_of_detected"] = worst(
+        firsts(step_runs), lambda d: d["latency_steps"]
     )
-    report["detect_steps_max"] = worst(steps, step_firsts.count(None))
-    report["detect_steps_max_of_detected"] = max((s for s in steps if s is not None), default=None)
-    heat = [first_detection(r) for n, r in cycle_runs.items() if n.startswith("overheating")]
     report["overheat_detect_s_max"] = worst(
-        [d["latency_s"] for d in heat if d is not None], heat.count(None)
-    )
+        firsts(cycle_runs, "overheating"), lambda d: d["latency_s"]
+    )[0]
     report["missed_detections"] = len(missed)
     report["missed"] = missed
     report["misattributed"] = sum(

@@ -150,9 +150,9 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
         # onto them (the six-segment gait loses its tail's press when the tail fails): the
         # learner starts from the fastest
         from learning.baselines import baselines  # noqa: PLC0415
-        from learning.policy import follow, greedy_actions  # noqa: PLC0415
+        from learning.policy import greedy_gait  # noqa: PLC0415
 
-        _path, cycle = follow(greedy_actions("actor-critic-factored", tables, mdp), 1)
+        _path, cycle = greedy_gait("actor-critic-factored", tables, mdp, 1)
         walks = mdp.cycle_speed(cycle)[0]
         best = max(baselines(mdp), key=lambda baseline: baseline.mm_per_step)
         if best.mm_per_step > walks:

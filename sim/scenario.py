@@ -361,12 +361,13 @@ def summarise(
             if o is not None and segment_of(f) == failure["segment"]
         ]
         earlier = [o for o in resolved if o <= at_s + 1e-9]
-        onset = min(own)[0] if own else (max(earlier) if earlier else first_onset)
+        first_own = min(own) if own else None  # (onset, at a step) of the earliest
+        onset = first_own[0] if first_own else (max(earlier) if earlier else first_onset)
         # a verdict before its segment's fault began cannot be of that fault
-        early = bool(own) and failure["cycle"] < round(min(own)[0] / period)
+        early = first_own is not None and failure["cycle"] < round(first_own[0] / period)
         # a step fault starts as a step begins, in the cycle the step before it ended: that
         # step is not one the detection took
-        at_boundary = bool(own) and min(own)[1]
+        at_boundary = first_own is not None and first_own[1]
         # when the fault first showed on the line, as the simulator reported it (the reads of
         # daemon cycle c see the simulator at c periods, one per goal packet)
         shows = SHOWS.get(failure["kind"])
@@ -492,6 +493,13 @@ def summarise(
     result["failed_expectations"] = check(scenario["expect"], result)
     result["passed"] = not result["failed_expectations"]
     return result
+
+
+def expected_segments(result: dict[str, Any]) -> list[int]:
+    """The segments a run's scenario expects verdicts on: ``detected_segments``, or where it
+    does not say, the segments a fault was put on."""
+    expected = result.get("expected_segments")
+    return list(result.get("faulted_segments") or [] if expected is None else expected)
 
 
 def detection_latency_field(detection: dict[str, Any]) -> str:
@@ -621,11 +629,7 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
             continue
         limit = expect[key]
         # a fault no verdict named has no latency to hold to the limit: it fails it
-        wanted = expect.get("detected_segments")
-        missed = sorted(
-            set(result["faulted_segments"] if wanted is None else wanted)
-            - set(result["segments_named"])
-        )
+        missed = sorted(set(expected_segments(result)) - set(result["segments_named"]))
         for segment in missed:
             failed.append(f"segment {segment} not detected: no latency within {key} {limit}")
         if not detections and not missed:

@@ -122,8 +122,15 @@ def test_a_run_that_expects_no_verdict_is_no_missed_detection():
 
 
 def test_an_unknown_latency_is_no_worst_case():
-    report = faults.summarise({"weak-tail": result([detection(steps=None)], [0])}, {})
+    report = faults.summarise(
+        {
+            "weak-tail": result([detection(segment=0, steps=None)], [0]),
+            "weak-head": result([detection(segment=5, steps=1)], [5]),
+        },
+        {},
+    )
     assert report["detect_steps_max"] is None and not target(report, "detect_steps_max")
+    assert report["detect_steps_max_of_detected"] == 1
 
 
 def test_a_stuck_servo_is_judged_from_when_it_showed():
