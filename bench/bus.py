@@ -26,13 +26,13 @@ from pathlib import Path
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller import protocol as p
-from controller.bus import Bus, BusConfig, ReadPlan
-from controller.transport import SerialTransport
+from controller.bus.bus import Bus, BusConfig, ReadPlan
+from controller.bus.transport import SerialTransport
 from sim.clock import ManualClock
-from sim.gaits import two_motion_gait
 from sim.protocol_sim import register_robot, unregister
 from sim.robot import DEFAULT_CALIBRATION, SimRobot
+from wormcore import protocol as p
+from wormcore.gaits import two_motion_gait
 
 SEGMENTS = 6
 SERVO_IDS = tuple(range(1, 4 * SEGMENTS + 1))

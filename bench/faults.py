@@ -63,8 +63,8 @@ from typing import Any
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller.cliutil import positive_int
 from sim import scenario
+from wormcore.cliutil import positive_int
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 CYCLE_KINDS = ("dead", "stuck", "overheating")

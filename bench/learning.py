@@ -66,12 +66,12 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from learning.actor_critic import FORMS
+from learning.learners import evaluate, train
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
-from learning.train import evaluate, train
-from learning.training import TrainConfig, TrainResult
-from sim.gaits import regressive_wave, two_motion_gait
-from sim.params import RobotParams
+from learning.runs import TrainConfig, TrainResult
+from wormcore.gaits import regressive_wave, two_motion_gait
+from wormcore.params import RobotParams
 
 PARTS = ("three", "four", "six", "qlearning", "five")
 DEFAULT_PARTS = ("three", "four", "six")

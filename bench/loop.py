@@ -2,7 +2,7 @@
 
 Run from the repository root: ``.venv/bin/python bench/loop.py [--seconds S] [--watchers N]``.
 Prints ONE JSON object on stdout (progress on stderr). Two runs of the real daemon
-(``controller.daemon.run``, in this process, its socket in a temporary directory), each walking
+(``controller.daemon.main.run``, in this process, its socket in a temporary directory), each walking
 the two-motion gait:
 
 1. **50 Hz** (``loop.period_s`` 0.02) on the in-process simulator answering at once (no wire
@@ -18,7 +18,7 @@ the two-motion gait:
    * ``wire_rate_fraction`` (named ``wire_fraction`` before; the same figure): against the
      wire-limited rate, 1 / the line time of one cycle (the goal packet and every read,
      averaged over the cycles with and without the round-robin health read:
-     ``controller.config.cycle_wire_time_s(config, mean=True)``), i.e. the wire time x the
+     ``controller.daemon.config.cycle_wire_time_s(config, mean=True)``), i.e. the wire time x the
      cycles per second. 1.0 would be a line never idle. The period policy caps it: the period
      is the longest cycle's wire time x (1 + ``loop.period_margin``), 1.1 by default, so a loop
      that keeps every deadline reaches about 0.90 and no more.
@@ -48,11 +48,11 @@ from typing import Any
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller import daemon
-from controller.config import config_from_mapping, cycle_wire_time_s
-from controller.logs import configure_logging
-from controller.sdnotify import Notifier
-from controller.wormctl import Connection, request
+from controller.daemon import main as daemon
+from controller.daemon.config import config_from_mapping, cycle_wire_time_s
+from controller.daemon.logs import configure_logging
+from controller.daemon.sdnotify import Notifier
+from controller.tools.wormctl import Connection, request
 
 
 def log(message: str) -> None:

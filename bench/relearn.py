@@ -4,7 +4,8 @@ Run from the repository root: ``.venv/bin/python bench/relearn.py [--seeds N] [-
 Prints ONE JSON object on stdout (a line per run on stderr).
 
 When a segment fails the daemon relearns a gait over the working segments with
-``controller.learn.learn_in_worker`` (``keep_best=True``: the fastest of the learned gait and the
+``controller.daemon.learn.learn_in_worker`` (``keep_best=True``: the fastest of the learned gait
+and the
 two reference gaits is walked). Keeping the best hides a weak learner, so this benchmark scores
 the learner's OWN greedy gait, ``candidates_mm_per_step["learned"]``:
 
@@ -14,11 +15,14 @@ the learner's OWN greedy gait, ``candidates_mm_per_step["learned"]``:
   (``learning.baselines``), target >= ``TARGET_RATIO_TO_REFERENCE``.
 
 The runs reproduce the shipped fault scenarios' chains (``CHAINS``) as the daemon runs them
-(``controller.runtime.Runtime._warm_start``): each relearning of a chain starts warm from the gait
+(``controller.daemon.runtime.Runtime._warm_start``): each relearning of a chain starts warm from
+the gait
 walked before it, the six-segment two-motion gait at first, then the gait the previous run of the
 chain kept together with the policy file that run wrote (to a temporary state directory, read
-back by ``controller.learn.warm_tables`` exactly as in the daemon). The budgets are the daemon's
-(``controller.learn.relearn_budget``). Every working set is also learned cold (``warm=None``, as
+back by ``controller.daemon.learn.warm_tables`` exactly as in the daemon). The budgets are the
+daemon's
+(``controller.daemon.learn.relearn_budget``). Every working set is also learned cold
+(``warm=None``, as
 with ``relearn.warm_start: false``). The daemon always uses seed 0; ``--seeds N`` runs 0..N-1.
 
 Runs are in this process, one at a time; ``wall_s`` is the learner's own time, ``call_s`` that of
@@ -46,8 +50,7 @@ from typing import Any
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from controller.cliutil import positive_int
-from controller.learn import (
+from controller.daemon.learn import (
     RELEARN_BUDGETS,
     RELEARN_PARALLEL,
     RELEARN_RATES,
@@ -58,8 +61,9 @@ from controller.learn import (
     mask_name,
     relearn_budget,
 )
-from sim.gaits import two_motion_gait
-from sim.params import RobotParams
+from wormcore.cliutil import positive_int
+from wormcore.gaits import two_motion_gait
+from wormcore.params import RobotParams
 
 N_SEGMENTS = 6
 #: The fault scenarios' chains of working sets (``scenarios/``); each run warms from the one

@@ -1,6 +1,6 @@
 """Benchmark of the vectorised kinematic model: transitions per second of ``transition_batch``.
 
-Measures how many six-segment transitions per second ``sim.batch.transition_batch`` computes on
+Measures how many six-segment transitions per second ``wormcore.batch.transition_batch`` computes on
 random transitions between the paper's angle levels {0, 20, ..., 100} deg (each segment's from
 and to level drawn independently and uniformly), with the default parameters (``substep_deg``
 2.5 deg: about 31 sub-steps per transition on average).
@@ -32,8 +32,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim.batch import random_level_transitions, transition_batch
-from sim.params import PAPER_LEVELS_DEG, RobotParams
+from wormcore.batch import random_level_transitions, transition_batch
+from wormcore.params import PAPER_LEVELS_DEG, RobotParams
 
 
 def _timings(

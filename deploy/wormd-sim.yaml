@@ -54,7 +54,7 @@ safety:
   on_shutdown: hold             # what SIGTERM leaves the robot doing: hold or relax
   failed_segment: torque_off    # a failed segment's servos: torque_off or brake
 
-health:                         # when a servo or segment counts as failed (controller/health.py)
+health:                         # when a servo or segment counts as failed (controller/robot/health.py)
   dead_missed_cycles: 3         # replies missed in a row that fail a servo
   window_cycles: 50             # cycles over which lost replies are counted
   intermittent_fail_fraction: 0.2  # lost replies in the window that fail a servo

@@ -152,8 +152,8 @@ import numpy.typing as npt
 
 from learning.mdp import GaitMDP
 from learning.policy import START_STATE, greedy_gait
-from learning.training import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
-from sim.batch import transition_batch
+from learning.runs import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
+from wormcore.batch import transition_batch
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

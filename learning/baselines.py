@@ -1,8 +1,8 @@
 """The reference gaits every learned gait is compared with, as state cycles of a ``GaitMDP``.
 
-* the regressive wave over the k working segments (``sim.gaits.regressive_wave(k)``: a pair of
+* the regressive wave over the k working segments (``wormcore.gaits.regressive_wave(k)``: a pair of
   adjacent gripping segments travelling from head to tail), and
-* the paper's two-motion gait over the k working segments (``sim.gaits.two_motion_gait(k)``:
+* the paper's two-motion gait over the k working segments (``wormcore.gaits.two_motion_gait(k)``:
   the rearmost and foremost working segments alternate 100/80 deg in opposition, the ones
   between 100/0 together).
 
@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from learning.mdp import GaitMDP
-from sim.gaits import Gait, regressive_wave, two_motion_gait
+from wormcore.gaits import Gait, regressive_wave, two_motion_gait
 
 
 @dataclass(frozen=True)

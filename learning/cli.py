@@ -12,7 +12,7 @@ ROBOT is ``--segments N`` (default 6) and ``--working LIST`` (comma-separated se
 tail = 0; default all), plus ``--workers N`` (processes computing the outcome tables). At least
 three segments must work: peristalsis needs three.
 
-* ``train`` learns a gait (``learning.train.train``; Q-learning through ``learning.qlearning``,
+* ``train`` learns a gait (``learning.learners.train``; Q-learning through ``learning.qlearning``,
   which owns the memory budget), shows a progress bar on a terminal (none when stderr is piped)
   and prints the greedy gait as angle vectors, its mm/step and mm/s and the wall time; ``--out``
   saves the policy and its learning curve (``learning.store``).
@@ -43,8 +43,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
-from controller.errors import WormdError
 from learning.baselines import Baseline, baselines
 from learning.mdp import MIN_WORKING_SEGMENTS, GaitMDP
 from learning.optimum import MAX_OPTIMUM_SEGMENTS, METHODS, CycleResult, optimum
@@ -57,8 +55,7 @@ from learning.qlearning import (
     format_bytes,
     train_q,
 )
-from learning.store import StoredPolicy, load, save_result
-from learning.training import (
+from learning.runs import (
     ALGORITHMS,
     OBJECTIVES,
     Progress,
@@ -66,15 +63,18 @@ from learning.training import (
     TrainResult,
     recommended_parallel_episodes,
 )
-from sim.batch import shutdown_workers
-from sim.params import RobotParams
+from learning.store import StoredPolicy, load, save_result
+from wormcore.batch import shutdown_workers
+from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
+from wormcore.errors import WormdError
+from wormcore.params import RobotParams
 
 PROG = "wormlearn"
 EXIT_INTERRUPTED = 130
 DEFAULT_SEGMENTS = 6
 UNITS = {"mm_per_step": "mm/step", "mm_per_s": "mm/s"}
 
-#: The shared learner interface (``learning.training``).
+#: The shared learner interface (``learning.runs``).
 Learner = Callable[[GaitMDP, TrainConfig, Progress | None], TrainResult]
 
 _SIZE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:e[+-]?[0-9]+)?)\s*([kmgt]?)(i?)(b?)\s*$", re.I)
@@ -347,18 +347,18 @@ def run_training(
     """Train with the learner of ``config.algorithm``.
 
     Q-learning goes straight to ``learning.qlearning.train_q``, whose memory budget is its own
-    parameter; every other learner through ``learning.train.train``.
+    parameter; every other learner through ``learning.learners.train``.
     """
     if config.algorithm == "q-learning":
         return train_q(mdp, config, progress, memory_budget_bytes=memory_budget_bytes)
     try:  # imported on demand: only these learners need it
-        module = importlib.import_module("learning.train")
+        module = importlib.import_module("learning.learners")
     except ModuleNotFoundError as exc:
-        if exc.name != "learning.train":
+        if exc.name != "learning.learners":
             raise
         raise WormdError(
             f"the {config.algorithm} learner is not available in this installation "
-            "(learning.train is missing); use --algorithm q-learning"
+            "(learning.learners is missing); use --algorithm q-learning"
         ) from exc
     train: Learner = module.train
     return train(mdp, config, progress)

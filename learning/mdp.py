@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sim.batch import transition_batch
-from sim.gaits import Gait
-from sim.params import PAPER_LEVELS_DEG, RobotParams
+from wormcore.batch import transition_batch
+from wormcore.gaits import Gait
+from wormcore.params import PAPER_LEVELS_DEG, RobotParams
 
 IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.errors import WormdError
+from wormcore.errors import WormdError
 
 INSTALL_HINT = "matplotlib is not installed: pip install 'wormd[plot]'"
 

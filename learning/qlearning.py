@@ -43,10 +43,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.errors import WormdError
 from learning.mdp import GaitMDP
 from learning.policy import START_STATE, greedy_gait
-from learning.training import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
+from learning.runs import RHO_EVERY_TRIALS, Progress, TrainConfig, TrainResult
+from wormcore.errors import WormdError
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]

@@ -7,7 +7,7 @@ loading one never runs code) holding these members:
     A 0-d unicode array: one JSON object (sorted keys) with
     ``format`` ("wormd-policy"), ``version`` (``FORMAT_VERSION``, an integer), ``kind``
     ("policy": a learner's tables; "gait": a cycle only), ``algorithm`` (one of
-    ``learning.training.ALGORITHMS``, or null for a gait), ``name`` (a gait's name, or null),
+    ``learning.runs.ALGORITHMS``, or null for a gait), ``name`` (a gait's name, or null),
     ``config`` (the ``TrainConfig`` as a dict, or null), ``params`` (the ``RobotParams`` it was
     learned for: ``n_segments``, ``substep_deg`` and the ``geometry``, ``servo`` and ``course``
     fields, as nested dicts), ``working`` (the working segment indices, tail = 0),
@@ -54,11 +54,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.errors import WormdError
 from learning.mdp import GaitMDP
 from learning.policy import greedy_actions
-from learning.training import ALGORITHMS, TrainConfig, TrainResult
-from sim.params import Course, Geometry, RobotParams, ServoSpec
+from learning.runs import ALGORITHMS, TrainConfig, TrainResult
+from wormcore.errors import WormdError
+from wormcore.params import Course, Geometry, RobotParams, ServoSpec
 
 FORMAT_NAME = "wormd-policy"
 FORMAT_VERSION = 1

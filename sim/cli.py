@@ -38,13 +38,13 @@ from collections.abc import Sequence
 from types import FrameType
 from typing import TextIO
 
-from controller.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
-from controller.errors import ConfigError
 from sim.clock import MonotonicClock
 from sim.control import ControlServer
 from sim.faults import check_targets, load_scenario
-from sim.params import Course, RobotParams
 from sim.robot import SimRobot
+from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
+from wormcore.errors import ConfigError
+from wormcore.params import Course, RobotParams
 
 PROG = "wormsim"
 _READ_CHUNK = 4096

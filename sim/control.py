@@ -50,9 +50,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Final
 
-from controller.errors import ConfigError, WormdError
 from sim.faults import fault_from_dict
 from sim.robot import SimRobot
+from wormcore.errors import ConfigError, WormdError
 
 #: The longest request line (not counting the newline), as on the daemon's socket.
 MAX_LINE_BYTES: Final = 65536
@@ -168,7 +168,7 @@ class ControlServer:
     """The control socket at ``path``, serving ``robot``; poll ``fds`` and call ``on_readable``.
 
     A stale socket file at ``path`` (no simulator behind it) is replaced; anything else there,
-    or a live simulator's socket, is a :class:`~controller.errors.ConfigError`.
+    or a live simulator's socket, is a :class:`~wormcore.errors.ConfigError`.
     """
 
     def __init__(self, robot: SimRobot, path: str | os.PathLike[str]) -> None:

@@ -32,7 +32,7 @@ A scenario file is YAML::
       - {kind: intermittent, servo: 10, fraction: 0.3, at_s: 2.0, duration_s: 5.0}
 
 Anything else (an unknown kind or key, a missing or ill-typed parameter, both ``servo`` and
-``segment``) is a :class:`~controller.errors.ConfigError` naming the key path, e.g.
+``segment``) is a :class:`~wormcore.errors.ConfigError` naming the key path, e.g.
 ``faults[1].sigma_ma: expected a number >= 0, got 'x'``; a ``duration_s`` that is not a
 number > 0 is ``faults[3].duration_s: expected a duration in seconds > 0, got 0``.
 """
@@ -48,8 +48,8 @@ from typing import Any
 
 import yaml
 
-from controller.errors import ConfigError
-from controller.protocol import MAX_SERVO_ID, MIN_SERVO_ID
+from wormcore.errors import ConfigError
+from wormcore.protocol import MAX_SERVO_ID, MIN_SERVO_ID
 
 
 class FaultKind(enum.StrEnum):

@@ -46,11 +46,11 @@ from typing import Any
 
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
-from controller.errors import ConfigError
 from sim.clock import MonotonicClock
 from sim.faults import check_targets, load_scenario
-from sim.params import RobotParams
 from sim.robot import SimRobot
+from wormcore.errors import ConfigError
+from wormcore.params import RobotParams
 
 #: URL options and their defaults (baud: the port's own baudrate).
 OPTIONS: tuple[str, ...] = ("segments", "seed", "wire_time", "baud", "echo", "faults")

@@ -9,18 +9,20 @@ give the same bytes.
 Per tick, each servo's setpoint slews toward its goal; each segment's FREE angle is the mean of the
 angles its driving servos imply (``implied = 2 sign (setpoint - offset)``; a stuck servo implies
 its locked position; a segment no servo drives is limp and rests where it is); the body moves
-quasi-statically (the model of :mod:`sim.kinematics`: actual angle ``min(free, contact)``,
+quasi-statically (the model of :mod:`wormcore.kinematics`: actual angle ``min(free, contact)``,
 friction weights ``mu F`` for pressing segments, the tail moves by minus the weighted median);
 and each servo's shaft goes where the mechanism lets it (``sign theta / 2 + offset``), so a servo
 whose setpoint is beyond the wall loads up and draws current up to stall.
 
-The body is a :class:`sim.kinematics.Body` (the kinematic model on plain floats, fast enough for
+The body is a :class:`wormcore.kinematics.Body` (the kinematic model on plain floats, fast enough
+for
 sub-steps every tick: the control-loop benchmark runs this simulator inside its measured cycle).
 Each tick is cut into sub-steps of at most ``substep_deg`` of free-angle change; per sub-step the
-robot gives :meth:`~sim.kinematics.Body.advance` every segment's free angle and the summed torque
+robot gives :meth:`~wormcore.kinematics.Body.advance` every segment's free angle and the summed
+torque
 with which its driving servos press it on the wall (each one's compliant position loop against
 the contact angle, saturating at its own torque cap, so a weak servo grips less). A limp segment
-is first relaxed (:meth:`~sim.kinematics.Body.relax`: it rests where it is) and passed as limp;
+is first relaxed (:meth:`~wormcore.kinematics.Body.relax`: it rests where it is) and passed as limp;
 a segment with a broken link is passed as unwalled.
 
 Modelling choices beyond ``DESIGN.md``:
@@ -44,8 +46,13 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from controller.errors import ConfigError
-from controller.protocol import (
+from sim.clock import Clock, ManualClock, MonotonicClock
+from sim.faults import Fault, FaultKind, check_targets
+from sim.servo import SimAssumptions, SimServo
+from wormcore.errors import ConfigError
+from wormcore.kinematics import Body
+from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.protocol import (
     BITS_PER_BYTE,
     BROADCAST_ID,
     MAX_SERVO_ID,
@@ -60,11 +67,6 @@ from controller.protocol import (
     TorqueMode,
     return_delay_s,
 )
-from sim.clock import Clock, ManualClock, MonotonicClock
-from sim.faults import Fault, FaultKind, check_targets
-from sim.kinematics import Body
-from sim.params import SERVOS_PER_SEGMENT, RobotParams
-from sim.servo import SimAssumptions, SimServo
 
 
 @dataclass(frozen=True)

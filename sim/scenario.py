@@ -16,7 +16,7 @@ simulator's position report), each relearning run's gait as the daemon kept it (
 apart from the kept one's, both against the better reference gait and, where it is computable
 (k <= 4), the exact optimum (``relearnings``), false positives, and whether the expectations
 held. On the shared clock a relearning run takes a fixed time (``LOCKSTEP_LEARN_S`` of
-``controller.runtime``); its wall time is reported apart (``learn_wall_s``).
+``controller.daemon.runtime``); its wall time is reported apart (``learn_wall_s``).
 
 A scenario::
 
@@ -91,8 +91,8 @@ from typing import Any
 
 import yaml
 
-from controller.errors import ConfigError
 from sim.faults import fault_from_dict
+from wormcore.errors import ConfigError
 
 SCENARIO_KEYS = {
     "name",
@@ -191,14 +191,14 @@ def _check_fault(path: Path, i: int, fault: object) -> None:
 
 def period_s(segments: int) -> float:
     """The control period (s) of a robot of ``segments`` segments by default: its run's clock."""
-    from controller.config import config_from_mapping, control_period_s  # noqa: PLC0415
+    from controller.daemon.config import config_from_mapping, control_period_s  # noqa: PLC0415
 
     return control_period_s(config_from_mapping({"robot": {"segments": segments}}))
 
 
 def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> dict[str, Any]:
     """Run one scenario; returns its result record."""
-    from controller.wormctl import request_sync, wait_for_daemon  # noqa: PLC0415
+    from controller.tools.wormctl import request_sync, wait_for_daemon  # noqa: PLC0415
 
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
@@ -253,7 +253,7 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
         config_path.write_text(yaml.safe_dump(config))
         with (workdir / "wormd.log").open("wb") as log_file:
             daemon = subprocess.Popen(
-                [sys.executable, "-m", "controller.daemon", "--config", str(config_path)],
+                [sys.executable, "-m", "controller.daemon.main", "--config", str(config_path)],
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
             )
@@ -418,7 +418,7 @@ def summarise(
         if after:
             # with a stored gait the resume is a matter of cycles on the shared clock; when a
             # gait was learned, the learning's wall time (on the shared clock a relearning run
-            # takes a fixed time, controller.runtime.LOCKSTEP_LEARN_S)
+            # takes a fixed time, controller.daemon.runtime.LOCKSTEP_LEARN_S)
             resume_cycles = after[0]["cycle"] - last_failure_cycle
             if after[0].get("learn_wall_s") is not None:
                 resume_s = float(after[0]["learn_wall_s"])
@@ -510,7 +510,7 @@ def detection_latency_field(detection: dict[str, Any]) -> str:
     return "latency_from_shown_cycles"
 
 
-#: Failure kinds (``controller.health``) timed also from when the fault showed: the key of the
+#: Failure kinds (``controller.robot.health``) timed also from when the fault showed: the key of the
 #: simulator's report that says so (see ``SimRobot.faults_showing``).
 SHOWS = {"overheated": "cut_out", "stuck": "stuck_away"}
 
@@ -553,7 +553,7 @@ def optimum_mm_per_step(segments: int, working: tuple[int, ...]) -> float:
     """The exact optimum's model speed over ``working`` (computable up to four segments)."""
     from learning.mdp import GaitMDP  # noqa: PLC0415
     from learning.optimum import optimum  # noqa: PLC0415
-    from sim.params import RobotParams  # noqa: PLC0415
+    from wormcore.params import RobotParams  # noqa: PLC0415
 
     return optimum(GaitMDP(RobotParams(n_segments=segments), working)).mm_per_step
 
@@ -679,7 +679,7 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from controller.cliutil import EXIT_USAGE, OneLineParser  # noqa: PLC0415
+    from wormcore.cliutil import EXIT_USAGE, OneLineParser  # noqa: PLC0415
 
     parser = OneLineParser(prog="wormsim scenario", description="Run fault scenarios.")
     parser.add_argument("files", nargs="+", type=Path, metavar="FILE")

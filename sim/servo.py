@@ -1,6 +1,6 @@
 """One simulated Futaba RS601CR command-type servo: its memory map, its packets, its physics.
 
-A :class:`SimServo` answers :class:`~controller.protocol.CommandPacket` s exactly as
+A :class:`SimServo` answers :class:`~wormcore.protocol.CommandPacket` s exactly as
 ``PROTOCOL.md`` describes (requests decoded by the project's codec, replies framed exactly as its
 ``ReplyPacket.encode``, which the tests check byte for byte) and carries the physical
 state the replies report: a setpoint that slews toward the goal at the speed limit, the present
@@ -26,7 +26,8 @@ import struct
 from dataclasses import dataclass
 from typing import Final
 
-from controller.protocol import (
+from wormcore.params import ServoSpec
+from wormcore.protocol import (
     ACK_BYTE,
     BROADCAST_ID,
     MAX_SERVO_ID,
@@ -44,7 +45,6 @@ from controller.protocol import (
     TorqueMode,
     checksum,
 )
-from sim.params import ServoSpec
 
 #: Model number reported at 0x00. The RS301CR's value, used as a stand-in: the RS601CR's is
 #: unconfirmed (PROTOCOL.md, "Unconfirmed").

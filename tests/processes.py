@@ -51,7 +51,7 @@ class Processes:
     def wormd(self, *args: str) -> subprocess.Popen[str]:
         """``wormd ARGS`` with stdout and stderr in one pipe, unbuffered (its log lines)."""
         proc = subprocess.Popen(
-            [sys.executable, "-m", "controller.daemon", *args],
+            [sys.executable, "-m", "controller.daemon.main", *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

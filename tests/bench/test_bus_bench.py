@@ -7,7 +7,7 @@ from typing import Any
 import pytest
 
 from bench import bus
-from controller.bus import BusConfig
+from controller.bus.bus import BusConfig
 
 
 def figures(**overrides: Any) -> dict[str, float | int]:

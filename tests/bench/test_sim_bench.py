@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bench import sim as sim_bench
-from sim.params import RobotParams
+from wormcore.params import RobotParams
 
 
 def figures(**overrides: object) -> dict[str, object]:

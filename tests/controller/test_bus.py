@@ -11,8 +11,8 @@ from collections.abc import Callable
 
 import pytest
 
-from controller import protocol as p
-from controller.bus import Bus, BusConfig, ReadPlan
+from controller.bus.bus import Bus, BusConfig, ReadPlan
+from wormcore import protocol as p
 
 PRESENT = p.REPLY_BLOCKS[p.ReplySelect.PRESENT]
 

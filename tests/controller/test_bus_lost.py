@@ -29,19 +29,16 @@ import pytest
 import structlog
 from serial.serialutil import SerialException
 
-from controller import daemon
-from controller import protocol as p
-from controller.bus import Bus, BusConfig, ReadPlan
-from controller.config import HealthConfig, config_from_mapping, load_config
-from controller.errors import BusLostError, ConfigError, TransportError
-from controller.health import MISS, OK, HealthMonitor
-from controller.protocol import TorqueMode
-from controller.runtime import Runtime, RuntimeSettings, State
-from controller.sdnotify import Notifier
-from controller.segments import ServoMap, make_segments
-from controller.server import CommandError
-from controller.transport import SerialOptions, SerialTransport
-from controller.wormctl import (
+from controller.bus.bus import Bus, BusConfig, ReadPlan
+from controller.bus.transport import SerialOptions, SerialTransport
+from controller.daemon import main as daemon
+from controller.daemon.config import HealthConfig, config_from_mapping, load_config
+from controller.daemon.runtime import Runtime, RuntimeSettings, State
+from controller.daemon.sdnotify import Notifier
+from controller.daemon.server import CommandError
+from controller.robot.health import MISS, OK, HealthMonitor
+from controller.robot.segments import ServoMap, make_segments
+from controller.tools.wormctl import (
     format_event,
     format_status,
     request,
@@ -50,9 +47,12 @@ from controller.wormctl import (
 )
 from sim import protocol_sim
 from sim.faults import Fault, FaultKind
-from sim.params import Course, RobotParams, ServoSpec
 from sim.protocol_sim import parse_url, register_robot, unregister
 from sim.robot import SimRobot
+from wormcore import protocol as p
+from wormcore.errors import BusLostError, ConfigError, TransportError
+from wormcore.params import Course, RobotParams, ServoSpec
+from wormcore.protocol import TorqueMode
 
 pytestmark = pytest.mark.timeout(60)
 

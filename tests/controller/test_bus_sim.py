@@ -15,13 +15,13 @@ from collections.abc import Iterator
 
 import pytest
 
-from controller import protocol as p
-from controller.bus import Bus, BusConfig, ReadPlan
-from controller.transport import SerialTransport
+from controller.bus.bus import Bus, BusConfig, ReadPlan
+from controller.bus.transport import SerialTransport
 from sim.clock import ManualClock
 from sim.faults import Fault, FaultKind
 from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
+from wormcore import protocol as p
 
 ALL_IDS = tuple(range(1, 25))
 SIGNS = (1.0, -1.0, -1.0, 1.0)

@@ -16,8 +16,8 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.bus import BusConfig
-from controller.config import (
+from controller.bus.bus import BusConfig
+from controller.daemon.config import (
     SIM_PORT,
     Config,
     GripConfig,
@@ -33,9 +33,9 @@ from controller.config import (
     sim_url,
     with_overrides,
 )
-from controller.errors import ConfigError
-from sim.params import Course, Geometry
 from sim.protocol_sim import parse_url
+from wormcore.errors import ConfigError
+from wormcore.params import Course, Geometry
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -264,7 +264,7 @@ ERRORS = [
         "config key grip.release_current_ma: must be below grip.current_threshold_ma (400 mA)",
     ),
     (
-        "sim.params check becomes the section's key",
+        "wormcore.params check becomes the section's key",
         "robot:\n  geometry:\n    min_angle_deg: 100\n    max_angle_deg: 90\n",
         "config key robot.geometry: need 0 <= min_angle_deg < max_angle_deg < 180, got 100.0, 90.0",
     ),

@@ -16,21 +16,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller import daemon
-from controller.config import config_from_mapping
-from controller.protocol import TorqueMode
-from controller.runtime import Runtime
-from controller.sdnotify import Notifier
-from controller.server import AlreadyRunningError
-from controller.wormctl import Connection, request
+from controller.daemon import main as daemon
+from controller.daemon.config import config_from_mapping
+from controller.daemon.runtime import Runtime
+from controller.daemon.sdnotify import Notifier
+from controller.daemon.server import AlreadyRunningError
+from controller.tools.wormctl import Connection, request
 from learning.baselines import two_motion
 from learning.mdp import GaitMDP
+from learning.runs import TrainConfig, TrainResult
 from learning.store import save_result
-from learning.training import TrainConfig, TrainResult
 from learning.warm import gait_policy
-from sim.params import Course, RobotParams
 from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
+from wormcore.params import Course, RobotParams
+from wormcore.protocol import TorqueMode
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from controller import demo
+from controller.tools import demo
 
 
 @pytest.mark.timeout(120)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from controller.gait import Phase, StepExecutor, StepSettings, builtin_gaits
+from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
 
 NOMINAL_DEG = 73.74  # the 250 mm wall's contact angle
 SETTINGS = StepSettings(

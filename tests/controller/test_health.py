@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from controller.config import HealthConfig
-from controller.health import CORRUPT, MISS, OK, HealthMonitor
-from controller.segments import ServoMap, make_segments
-from sim.params import ServoSpec
+from controller.daemon.config import HealthConfig
+from controller.robot.health import CORRUPT, MISS, OK, HealthMonitor
+from controller.robot.segments import ServoMap, make_segments
+from wormcore.params import ServoSpec
 
 SPEC = ServoSpec()
 

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 import structlog
 
-from controller.logs import configure_logging, reset_logging
+from controller.daemon.logs import configure_logging, reset_logging
 
 PREFIX = re.compile(r"<(\d)>")
 
@@ -46,12 +46,12 @@ def json_lines(stream: io.StringIO) -> list[tuple[int, dict[str, Any]]]:
 def test_json_line_fields():
     stream = io.StringIO()
     configure_logging("info", "json", stream)
-    structlog.get_logger("controller.bus").info("bus_up", port="/dev/wormd-rs485", servos=24)
+    structlog.get_logger("controller.bus.bus").info("bus_up", port="/dev/wormd-rs485", servos=24)
     [(priority, event)] = json_lines(stream)
     assert priority == 6
     assert event["event"] == "bus_up"
     assert event["level"] == "info"
-    assert event["logger"] == "controller.bus"
+    assert event["logger"] == "controller.bus.bus"
     assert event["port"] == "/dev/wormd-rs485"
     assert event["servos"] == 24
     assert event["timestamp"].endswith("Z")
@@ -136,14 +136,14 @@ def test_traceback_stays_on_one_line():
 def test_console_on_a_tty_has_no_prefix():
     stream = FakeTty()
     configure_logging("info", "auto", stream)
-    structlog.get_logger("controller.bus").info("bus_up", servos=24)
+    structlog.get_logger("controller.bus.bus").info("bus_up", servos=24)
     logging.getLogger("serial").warning("from stdlib")
     lines = stream.getvalue().splitlines()
     assert len(lines) == 2
     for line in lines:
         assert not PREFIX.match(line)
         assert not line.startswith("{")
-    assert "bus_up" in lines[0] and "servos" in lines[0] and "controller.bus" in lines[0]
+    assert "bus_up" in lines[0] and "servos" in lines[0] and "controller.bus.bus" in lines[0]
     assert "from stdlib" in lines[1]
     assert "\x1b[" in lines[0]  # coloured: it is a terminal
 

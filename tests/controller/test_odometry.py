@@ -6,13 +6,13 @@ import math
 
 import pytest
 
-from controller import protocol as proto
-from controller.odometry import Odometer
-from controller.segments import ServoMap, make_segments
+from controller.robot.odometry import Odometer
+from controller.robot.segments import ServoMap, make_segments
 from sim.clock import ManualClock
-from sim.gaits import regressive_wave, two_motion_gait
-from sim.params import Course, RobotParams
 from sim.robot import SimRobot
+from wormcore import protocol as proto
+from wormcore.gaits import regressive_wave, two_motion_gait
+from wormcore.params import Course, RobotParams
 
 
 def walk_and_measure(gait, cycles: int, wall_mm: float = 250.0, period_s: float = 0.02):

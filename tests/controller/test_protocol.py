@@ -12,8 +12,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from controller import protocol as p
-from controller.errors import ChecksumError, PacketError, ProtocolError
+from wormcore import protocol as p
+from wormcore.errors import ChecksumError, PacketError, ProtocolError
 
 
 def hexbytes(text: str) -> bytes:

@@ -1,4 +1,4 @@
-"""Online refinement (controller.refine) against worlds the model is wrong or right about.
+"""Online refinement (controller.daemon.refine) against worlds the model is wrong or right about.
 
 The "robot" here is the kinematic model of another course: each step the refiner asks for is
 scored by that world's exact transition (the measured distance and time), so the tests see what
@@ -14,15 +14,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.config import RefineConfig, config_from_mapping
-from controller.errors import ConfigError
-from controller.refine import Refiner
+from controller.daemon.config import RefineConfig, config_from_mapping
+from controller.daemon.refine import Refiner
+from learning.learners import train
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
-from learning.train import train
-from learning.training import TrainConfig
-from sim.gaits import Gait, regressive_wave, two_motion_gait
-from sim.params import Course, RobotParams
+from learning.runs import TrainConfig
+from wormcore.errors import ConfigError
+from wormcore.gaits import Gait, regressive_wave, two_motion_gait
+from wormcore.params import Course, RobotParams
 
 pytestmark = pytest.mark.timeout(120)
 

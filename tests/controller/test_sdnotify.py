@@ -9,7 +9,7 @@ import uuid
 import pytest
 import structlog
 
-from controller.sdnotify import STATUS_MAX_CHARS, Notifier, sanitise_value
+from controller.daemon.sdnotify import STATUS_MAX_CHARS, Notifier, sanitise_value
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from controller.segments import GripSensor, ServoMap, ServoReading, make_segments
+from controller.robot.segments import GripSensor, ServoMap, ServoReading, make_segments
 from sim.robot import DEFAULT_CALIBRATION
 
 

@@ -23,8 +23,8 @@ from typing import Any
 import pytest
 import structlog
 
-from controller import paths
-from controller.server import (
+from controller.daemon import paths
+from controller.daemon.server import (
     BAD_ARGS,
     BAD_JSON,
     BAD_REQUEST,

@@ -11,14 +11,14 @@ from typing import Any
 
 import pytest
 
-from controller.bus import Bus
-from controller.runtime import Runtime
-from controller.wormctl import request
+from controller.bus.bus import Bus
+from controller.daemon.runtime import Runtime
+from controller.tools.wormctl import request
 from sim.control import SimControlClient
 from sim.faults import Fault
-from sim.params import RobotParams
 from sim.robot import SimRobot
 from tests.controller.test_daemon import call, make_config, running
+from wormcore.params import RobotParams
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -10,8 +10,8 @@ import tty
 import pytest
 import structlog
 
-from controller.errors import TransportError
-from controller.transport import SerialOptions, SerialTransport, open_serial
+from controller.bus.transport import SerialOptions, SerialTransport, open_serial
+from wormcore.errors import TransportError
 
 
 @pytest.fixture

@@ -21,8 +21,9 @@ from typing import Any
 import pytest
 import structlog
 
-from controller import paths, wormctl
-from controller.server import BAD_ARGS, REFUSED, CommandError, ControlServer
+from controller.daemon import paths
+from controller.daemon.server import BAD_ARGS, REFUSED, CommandError, ControlServer
+from controller.tools import wormctl
 
 COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault")
 

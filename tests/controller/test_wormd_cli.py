@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from controller import daemon
-from controller.wormctl import request_sync, wait_for_daemon
+from controller.daemon import main as daemon
+from controller.tools.wormctl import request_sync, wait_for_daemon
 
 
 @pytest.fixture

@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 import yaml
 
-from controller.errors import ConfigError
 from sim import scenario
+from wormcore.errors import ConfigError
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
 

@@ -26,12 +26,12 @@ from learning.actor_critic import (
     td_errors,
     train_actor_critic,
 )
+from learning.learners import train
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.policy import greedy_actions
-from learning.train import train
-from learning.training import TrainConfig
-from sim.params import RobotParams
+from learning.runs import TrainConfig
+from wormcore.params import RobotParams
 
 JOINT = "actor-critic"
 FACTORED = "actor-critic-factored"

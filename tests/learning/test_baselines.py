@@ -7,8 +7,8 @@ import pytest
 from learning.baselines import baselines, evaluate_gait, regressive, two_motion
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
-from sim.gaits import Gait, two_motion_gait
-from sim.params import RobotParams
+from wormcore.gaits import Gait, two_motion_gait
+from wormcore.params import RobotParams
 
 #: Four segments over every level but 20 deg: 625 x 625 outcomes (~5 s of kinematics, against
 #: ~20 s for the full 1296 x 1296 table). The levels hold both baselines and both exact optima

@@ -135,9 +135,9 @@ def test_train_dispatches_other_learners_to_learning_train(capsys, monkeypatch):
         calls.append((mdp.k, config.algorithm, config.alpha))
         return train_q(mdp, dataclasses.replace(config, algorithm="q-learning"), progress)
 
-    fake = types.ModuleType("learning.train")
+    fake = types.ModuleType("learning.learners")
     fake.train = fake_train  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "learning.train", fake)
+    monkeypatch.setitem(sys.modules, "learning.learners", fake)
     payload = run_json(
         capsys,
         [

@@ -9,10 +9,10 @@ from hypothesis import strategies as st
 
 from learning.mdp import GaitMDP
 from learning.policy import follow, greedy_actions
-from sim.batch import transition_batch
-from sim.gaits import regressive_wave, two_motion_gait
-from sim.kinematics import Body
-from sim.params import RobotParams
+from wormcore.batch import transition_batch
+from wormcore.gaits import regressive_wave, two_motion_gait
+from wormcore.kinematics import Body
+from wormcore.params import RobotParams
 
 SIX = GaitMDP()
 THREE = GaitMDP(RobotParams(n_segments=3))

@@ -9,7 +9,7 @@ import pytest
 
 from learning.mdp import GaitMDP
 from learning.optimum import _best_ratio_cycle, max_mean_cycle, optimum
-from sim.params import RobotParams
+from wormcore.params import RobotParams
 
 
 def simple_cycles(n: int, edges: np.ndarray) -> list[list[int]]:

@@ -8,7 +8,6 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from controller.errors import WormdError
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.qlearning import (
@@ -19,8 +18,9 @@ from learning.qlearning import (
     q_table_bytes,
     train_q,
 )
-from learning.training import TrainConfig
-from sim.params import RobotParams
+from learning.runs import TrainConfig
+from wormcore.errors import WormdError
+from wormcore.params import RobotParams
 
 PAPER = TrainConfig(algorithm="q-learning", alpha=0.7, gamma=0.4, trials=3000, steps=40, seed=1)
 SHORT = dataclasses.replace(PAPER, trials=200, seed=7)

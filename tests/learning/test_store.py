@@ -14,11 +14,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from controller.errors import WormdError
 from learning import store
 from learning.baselines import two_motion
 from learning.mdp import GaitMDP
 from learning.qlearning import train_q
+from learning.runs import TrainConfig, TrainResult
 from learning.store import (
     FORMAT_VERSION,
     PolicyFileError,
@@ -28,8 +28,8 @@ from learning.store import (
     save_gait,
     save_result,
 )
-from learning.training import TrainConfig, TrainResult
-from sim.params import Course, Geometry, RobotParams
+from wormcore.errors import WormdError
+from wormcore.params import Course, Geometry, RobotParams
 
 CONFIG = TrainConfig(algorithm="q-learning", alpha=0.7, gamma=0.4, trials=60, steps=20, seed=3)
 
@@ -260,7 +260,7 @@ WRITER = """
 import sys, numpy as np
 from learning.mdp import GaitMDP
 from learning.store import save_gait
-from sim.params import RobotParams
+from wormcore.params import RobotParams
 mdp = GaitMDP(RobotParams(n_segments=3))
 path = sys.argv[1]
 i = 0

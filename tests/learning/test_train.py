@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from learning.actor_critic import train_actor_critic
+from learning.learners import evaluate, train
 from learning.mdp import GaitMDP
-from learning.train import evaluate, train
-from learning.training import TrainConfig, TrainResult
-from sim.gaits import two_motion_gait
-from sim.params import RobotParams
+from learning.runs import TrainConfig, TrainResult
+from wormcore.gaits import two_motion_gait
+from wormcore.params import RobotParams
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
-"""Warm starts (learning.warm, controller.learn.warm_tables): tables for a smaller working set."""
+"""Warm starts (learning.warm, controller.daemon.learn.warm_tables): tables for a smaller working
+set."""
 
 from __future__ import annotations
 
@@ -7,16 +8,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller.learn import WarmStart, warm_tables
+from controller.daemon.learn import WarmStart, warm_tables
 from learning.baselines import two_motion
+from learning.learners import train
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from learning.policy import follow, greedy_actions
+from learning.runs import TrainConfig
 from learning.store import save_gait, save_result
-from learning.train import train
-from learning.training import TrainConfig
 from learning.warm import follow_cycle, gait_policy, project_policy
-from sim.params import RobotParams
+from wormcore.params import RobotParams
 
 pytestmark = pytest.mark.timeout(120)
 

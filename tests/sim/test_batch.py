@@ -8,15 +8,15 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from sim import gaits
-from sim.batch import (
+from wormcore import gaits
+from wormcore.batch import (
     PARALLEL_MIN_ROWS,
     random_level_transitions,
     shutdown_workers,
     transition_batch,
 )
-from sim.kinematics import Body, contact_angle_deg
-from sim.params import PAPER_LEVELS_DEG, Course, RobotParams
+from wormcore.kinematics import Body, contact_angle_deg
+from wormcore.params import PAPER_LEVELS_DEG, Course, RobotParams
 
 PARAMS = RobotParams()
 

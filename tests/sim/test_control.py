@@ -18,7 +18,6 @@ from typing import Any
 import pytest
 import serial
 
-from controller import protocol as p
 from sim.clock import ManualClock
 from sim.control import (
     MAX_LINE_BYTES,
@@ -28,9 +27,10 @@ from sim.control import (
     reply_to_line,
 )
 from sim.faults import Fault, FaultKind
-from sim.params import RobotParams
 from sim.robot import SimRobot
 from tests.processes import wormsim_command
+from wormcore import protocol as p
+from wormcore.params import RobotParams
 
 # ---------------------------------------------------------------------------------------------
 # The requests, on a robot in this process

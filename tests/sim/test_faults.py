@@ -9,8 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from controller import protocol as p
-from controller.errors import ConfigError, ProtocolError
 from sim.clock import ManualClock
 from sim.faults import (
     Fault,
@@ -20,8 +18,10 @@ from sim.faults import (
     load_scenario,
     parse_scenario,
 )
-from sim.params import RobotParams
 from sim.robot import DEFAULT_CALIBRATION, SimRobot
+from wormcore import protocol as p
+from wormcore.errors import ConfigError, ProtocolError
+from wormcore.params import RobotParams
 
 READ_PRESENT = p.read_block
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim import gaits
-from sim.kinematics import (
+from wormcore import gaits
+from wormcore.kinematics import (
     Body,
     body_centres_mm,
     contact_angle_deg,
@@ -24,7 +24,7 @@ from sim.kinematics import (
     weighted_median,
     weighted_median_scalar,
 )
-from sim.params import Course, Geometry, RobotParams, ServoSpec
+from wormcore.params import Course, Geometry, RobotParams, ServoSpec
 
 PARAMS = RobotParams()
 GEOMETRY = PARAMS.geometry

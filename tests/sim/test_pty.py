@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 import serial
 
-from controller import protocol as p
 from tests.processes import wormsim_command
+from wormcore import protocol as p
 
 
 @pytest.mark.timeout(20)

@@ -7,17 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from controller import protocol as p
 from sim.clock import ManualClock
-from sim.gaits import two_motion_gait
-from sim.kinematics import Body, contact_angle_deg
-from sim.params import Course, RobotParams
 from sim.robot import (
     DEFAULT_CALIBRATION,
     JointCalibration,
     SimRobot,
     default_servo_ids,
 )
+from wormcore import protocol as p
+from wormcore.gaits import two_motion_gait
+from wormcore.kinematics import Body, contact_angle_deg
+from wormcore.params import Course, RobotParams
 
 WALL_CONTACT_DEG = 73.74  # the paper's 250 mm wall
 

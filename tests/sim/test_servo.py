@@ -6,7 +6,6 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller import protocol as p
 from sim.servo import (
     CCW_ANGLE_LIMIT_DEG,
     CW_ANGLE_LIMIT_DEG,
@@ -15,6 +14,7 @@ from sim.servo import (
     SimServo,
     encode_reply,
 )
+from wormcore import protocol as p
 
 
 def hx(text: str) -> bytes:

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 import serial
 
-from controller import protocol as p
 from sim import protocol_sim
 from sim.clock import ManualClock
 from sim.faults import Fault, FaultKind
-from sim.params import RobotParams
 from sim.robot import SimRobot
+from wormcore import protocol as p
+from wormcore.params import RobotParams
 
 PRESENT_1 = p.read_block(1, p.ReplySelect.PRESENT)
 

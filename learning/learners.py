@@ -7,7 +7,7 @@
 * ``"q-learning"``: ``learning.qlearning.train_q`` (imported when first asked for, so the
   Actor-Critic works in an installation without it).
 
-Every learner returns a ``learning.training.TrainResult``. ``evaluate(mdp, cycle)`` gives a
+Every learner returns a ``learning.runs.TrainResult``. ``evaluate(mdp, cycle)`` gives a
 gait's speed in both units the project uses.
 """
 
@@ -19,7 +19,7 @@ from typing import Any
 
 from learning.actor_critic import FORMS, train_actor_critic
 from learning.mdp import GaitMDP
-from learning.training import ALGORITHMS, Progress, TrainConfig, TrainResult
+from learning.runs import ALGORITHMS, Progress, TrainConfig, TrainResult
 
 
 def train(

@@ -25,7 +25,7 @@ import serial
 import serial.rs485
 import structlog
 
-from controller.errors import TransportError
+from wormcore.errors import TransportError
 
 log = structlog.get_logger(__name__)
 

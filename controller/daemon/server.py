@@ -49,7 +49,7 @@ from typing import Any, Final, TypeAlias
 
 import structlog
 
-from controller.errors import WormdError
+from wormcore.errors import WormdError
 
 log = structlog.get_logger(__name__)
 

@@ -31,7 +31,7 @@ class BusLostError(TransportError):
     """The bus has lost its line (the USB adapter unplugged, the tty answering EIO).
 
     The bus raises it for every failure of its transport, and for every call while the line is
-    down, until :meth:`controller.bus.Bus.reopen` succeeds; the runtime reacts by holding the
+    down, until :meth:`controller.bus.bus.Bus.reopen` succeeds; the runtime reacts by holding the
     robot, retrying the port and reporting it. A servo that does not answer is not this: that is
     a timeout in the transaction's result, judged by the health monitor.
     """

@@ -35,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sim.kinematics import Body
-from sim.params import RobotParams
+from wormcore.kinematics import Body
+from wormcore.params import RobotParams
 
 GRIP_DEG = 100.0
 """Angle of a gripping segment in the reference gaits."""

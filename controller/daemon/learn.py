@@ -28,8 +28,8 @@ from typing import Any
 
 import structlog
 
-from sim.gaits import Gait
-from sim.params import RobotParams
+from wormcore.gaits import Gait
+from wormcore.params import RobotParams
 
 log = structlog.get_logger(__name__)
 
@@ -95,7 +95,7 @@ RELEARN_RATES: dict[int, tuple[float, float]] = {
 
 def relearn_parallel(working_segments: int) -> int:
     """Episodes run side by side when relearning over ``working_segments``."""
-    from learning.training import recommended_parallel_episodes  # noqa: PLC0415
+    from learning.runs import recommended_parallel_episodes  # noqa: PLC0415
 
     width = RELEARN_PARALLEL.get(working_segments)
     return recommended_parallel_episodes(working_segments) if width is None else width
@@ -139,7 +139,7 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
             passed_over.append(f"policy {warm.policy_path}: {exc}")
     if tables is None:
         try:
-            from sim.gaits import Gait  # noqa: PLC0415
+            from wormcore.gaits import Gait  # noqa: PLC0415
 
             cycle = mdp.gait_states(Gait(warm.gait_name, warm.cycle_deg))
             tables, source = gait_policy(mdp, cycle), f"gait {warm.gait_name}"
@@ -195,10 +195,10 @@ def learn_in_worker(
     ``warm``: start from what the robot knew (``warm_tables``) with a narrow deviation.
     """
     from learning.baselines import baselines  # noqa: PLC0415 - the worker imports what it needs
+    from learning.learners import train  # noqa: PLC0415
     from learning.mdp import GaitMDP  # noqa: PLC0415
+    from learning.runs import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
     from learning.store import save_result  # noqa: PLC0415
-    from learning.train import train  # noqa: PLC0415
-    from learning.training import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
     from learning.warm import WARM_SIGMA_INIT, follow_cycle  # noqa: PLC0415
 
     mdp = GaitMDP(params, working, dense=False)  # only the transitions visited: quick starts
@@ -425,7 +425,7 @@ def load_stored_gaits(
     state_dir: Path, params: RobotParams
 ) -> tuple[dict[str, Gait], set[str], list[dict[str, str]]]:
     """The gaits in ``state_dir`` learned for this robot, the names of those among them that
-    online refinement wrote (``controller.refine``), and the files that were refused."""
+    online refinement wrote (``controller.daemon.refine``), and the files that were refused."""
     from learning.mdp import GaitMDP  # noqa: PLC0415
     from learning.store import load  # noqa: PLC0415
 

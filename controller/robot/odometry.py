@@ -5,7 +5,8 @@ centre moves along the body as the measured angles change; the tail's displaceme
 that balances the friction forces, minus the weighted median of those body-frame displacements,
 each segment weighted by the friction it can hold. A gripping segment holds ``mu x N`` with the
 normal force ``N`` estimated from its servos' current (torque = (current - idle) / mA per N m,
-force = torque / (L cos(theta/2)), as in ``sim.kinematics.pressing_force_n``); any other segment
+force = torque / (L cos(theta/2)), as in ``wormcore.kinematics.pressing_force_n``); any other
+segment
 only the rolling drag. The change between two readings is integrated in sub-steps of at most
 ``substep_deg`` of any segment's angle, interpolating linearly, as the simulator does. Within a
 reading's interval a segment counts as gripping only where its interpolated angle is at or beyond
@@ -21,8 +22,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from sim.kinematics import contact_angle_deg, weighted_median_scalar
-from sim.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.kinematics import contact_angle_deg, weighted_median_scalar
+from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
 
 _HALF_RAD_PER_DEG = math.pi / 360.0
 

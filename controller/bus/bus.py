@@ -29,9 +29,9 @@ from typing import Final
 
 import structlog
 
-from controller import protocol as proto
-from controller.errors import BusLostError, ProtocolError, TransportError
-from controller.transport import Transport
+from controller.bus.transport import Transport
+from wormcore import protocol as proto
+from wormcore.errors import BusLostError, ProtocolError, TransportError
 
 log = structlog.get_logger(__name__)
 

@@ -5,7 +5,8 @@ world (a narrower pipe, other friction). After resuming, the daemon therefore ke
 tables (the critic V and the factored actor's means and deviations over the working segments)
 and updates them from what the robot measures: every finished step is a transition from the state
 the previous step commanded to the one this step commanded, and its reward is the distance the
-odometer measured over it (from the measured grips and angles, ``controller.odometry``), in the
+odometer measured over it (from the measured grips and angles, ``controller.robot.odometry``), in
+the
 learner's units (``reward_scale_mm``). The updates are the learner's own one-step Actor-Critic
 updates (``learning.actor_critic.td_errors`` and ``apply_update``): a microsecond-scale numpy
 call once per step, run in the control loop between cycles.
@@ -40,8 +41,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from controller.config import REFINE_SIGMA_MIN_LEVELS, RefineConfig
-from controller.learn import DEFAULT_ALPHA, DEFAULT_GAMMA
+from controller.daemon.config import REFINE_SIGMA_MIN_LEVELS, RefineConfig
+from controller.daemon.learn import DEFAULT_ALPHA, DEFAULT_GAMMA
 from learning.actor_critic import (
     ACTOR_STEP_RATIO,
     SIGMA_STEP_RATIO,
@@ -51,10 +52,10 @@ from learning.actor_critic import (
 )
 from learning.mdp import GaitMDP
 from learning.policy import follow
-from learning.training import DEFAULT_REWARD_SCALE_MM
+from learning.runs import DEFAULT_REWARD_SCALE_MM
 from learning.warm import follow_cycle, nearest_gait_steps
-from sim.gaits import Gait
-from sim.params import RobotParams
+from wormcore.gaits import Gait
+from wormcore.params import RobotParams
 
 AnyArray = npt.NDArray[Any]
 
@@ -215,7 +216,8 @@ class Refiner:
     def _update(self, origin: int, target: int, x: AnyArray, displacement_mm: float) -> None:
         states = np.array([origin], dtype=np.int64)
         actions = np.array([target], dtype=np.int64)
-        # the relearning runs' discount and reward units (controller.learn), so the critic the
+        # the relearning runs' discount and reward units (controller.daemon.learn), so the critic
+        # the
         # tables came with stays in its own scale
         rewards = np.array([displacement_mm / DEFAULT_REWARD_SCALE_MM])
         delta = td_errors(states, actions, rewards, self.tables["value"], DEFAULT_GAMMA)

@@ -1,6 +1,6 @@
 """Walking a gait on the robot: one step at a time, gripping the wall by current.
 
-A gait is a cycle of segment-angle vectors (tail first, degrees; ``sim.gaits.Gait``). A step
+A gait is a cycle of segment-angle vectors (tail first, degrees; ``wormcore.gaits.Gait``). A step
 commands every segment toward its angle in the step. Two kinds of segment:
 
 * A segment commanded to an angle at or beyond the nominal wall's contact angle is *gripping*:
@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 
-from sim.gaits import Gait, regressive_wave, two_motion_gait
+from wormcore.gaits import Gait, regressive_wave, two_motion_gait
 
 
 class Phase(Enum):

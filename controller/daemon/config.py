@@ -9,7 +9,7 @@ A small generic loader walks the dataclasses' type hints (int, float, bool, str,
 ``X | None``, tuples, ``dict[int, ...]``, nested dataclasses), so a section is declared once and
 checked everywhere the same way:
 
-- every error is a :class:`~controller.errors.ConfigError` of one line naming the key path and
+- every error is a :class:`~wormcore.errors.ConfigError` of one line naming the key path and
   what was expected, with the file and line where the file is known:
   ``wormd.yaml:12: config key loop.period_s: expected a positive number of seconds, got 'fast'``;
 - unknown keys are errors with the closest known key:
@@ -45,12 +45,12 @@ from typing import Any, Final, Literal
 import yaml
 from serial.serialutil import SerialException
 
-from controller import protocol as proto
-from controller.bus import BusConfig, ReadPlan
-from controller.errors import ConfigError
+from controller.bus.bus import BusConfig, ReadPlan
 from sim.faults import check_targets, load_scenario
-from sim.params import SERVOS_PER_SEGMENT, Course, Geometry
 from sim.protocol_sim import parse_url
+from wormcore import protocol as proto
+from wormcore.errors import ConfigError
+from wormcore.params import SERVOS_PER_SEGMENT, Course, Geometry
 
 __all__ = [
     "HEALTH_FIELDS",
@@ -410,7 +410,7 @@ class RobotConfig(_Section):
         metadata=_spec("per servo ID: sign (overrides the position's) and offset_deg"),
     )
     geometry: Geometry = field(
-        default_factory=Geometry, metadata=_spec("link geometry of a segment (see sim.params)")
+        default_factory=Geometry, metadata=_spec("link geometry of a segment (see wormcore.params)")
     )
 
     def _check(self) -> None:
@@ -603,7 +603,7 @@ class BusSection(_Section):
             )
 
     def bus_config(self) -> BusConfig:
-        """The line parameters :class:`~controller.bus.Bus` takes."""
+        """The line parameters :class:`~controller.bus.bus.Bus` takes."""
         return BusConfig(
             baud=self.baud,
             return_delay_s=self.return_delay_s,
@@ -776,7 +776,7 @@ class SafetyConfig(_Section):
 
 @dataclass(frozen=True)
 class HealthConfig(_Section):
-    """When a servo or segment counts as failed (see ``controller.health``)."""
+    """When a servo or segment counts as failed (see ``controller.robot.health``)."""
 
     dead_missed_cycles: int = field(
         default=3, metadata=_spec("replies missed in a row that fail a servo", low=1)
@@ -831,7 +831,7 @@ class HealthConfig(_Section):
 
 @dataclass(frozen=True)
 class RelearnConfig(_Section):
-    """Relearning a gait when a segment fails (``controller.learn``)."""
+    """Relearning a gait when a segment fails (``controller.daemon.learn``)."""
 
     enabled: bool = field(default=True, metadata=_spec("relearn and walk on after a failure"))
     budget_s: float = field(
@@ -862,7 +862,7 @@ REFINE_SIGMA_MIN_LEVELS = 0.3
 
 @dataclass(frozen=True)
 class RefineConfig(_Section):
-    """Online refinement of a learned gait from measured steps (``controller.refine``)."""
+    """Online refinement of a learned gait from measured steps (``controller.daemon.refine``)."""
 
     enabled: bool = field(
         default=True, metadata=_spec("keep learning from measured progress while walking")
@@ -955,7 +955,7 @@ class ModelConfig(_Section):
 
     course: Course = field(
         default_factory=Course,
-        metadata=_spec("the nominal running course (see sim.params.Course)"),
+        metadata=_spec("the nominal running course (see wormcore.params.Course)"),
     )
 
 
@@ -967,7 +967,7 @@ class SimConfig(_Section):
     which the ``fault`` command injects, at a time or at a gait step (see ``sim.control``)."""
 
     course: Course = field(
-        default_factory=Course, metadata=_spec("the simulated running course (see sim.params)")
+        default_factory=Course, metadata=_spec("the simulated running course (see wormcore.params)")
     )
     seed: int = field(default=0, metadata=_spec("seed of every random fault effect", low=0))
     wire_time: bool = field(
@@ -1143,7 +1143,7 @@ def _load_dataclass(cls: type, value: object, parts: _Parts) -> Any:
         return cls(**kwargs)
     except _KeyPathError as exc:
         raise exc.under(*parts) from None
-    except ValueError as exc:  # sim.params dataclasses check themselves
+    except ValueError as exc:  # wormcore.params dataclasses check themselves
         raise _KeyPathError(parts, str(exc)) from None
 
 

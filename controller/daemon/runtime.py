@@ -13,7 +13,7 @@ States: ``idle`` (torque on, holding the angles it has), ``walking`` (a gait), `
 every servo), ``immobile`` (fewer than three working segments), ``relearning`` (reserved for the
 fault-tolerance work: walking is paused while a new gait is learned).
 
-A lost bus (:class:`~controller.errors.BusLostError`: the port itself failed, not a servo) is no
+A lost bus (:class:`~wormcore.errors.BusLostError`: the port itself failed, not a servo) is no
 state of its own: the periods go on without bus traffic (the servos hold their last goals with
 torque on), walking pauses to ``holding``, the port is reopened every ``bus.reconnect_interval_s``
 in a worker thread, and once servos answer on it they are taken over as at start; ``status``
@@ -23,7 +23,7 @@ past the adapter, or the servos' power off) is lost the same way: twenty-four se
 in the same cycle is the line, not twenty-four failures, and latching every segment failed would
 leave the robot immobile until cleared by hand when the power comes back.
 
-Commands (the socket API; see ``controller.wormctl`` for their arguments) are served between
+Commands (the socket API; see ``controller.tools.wormctl`` for their arguments) are served between
 cycles; none of them waits on the bus except ``estop``, which sends torque off at once (it waits
 only for the transaction on the line to finish, a few milliseconds).
 """
@@ -44,9 +44,8 @@ from typing import Any
 import numpy as np
 import structlog
 
-from controller import protocol as proto
-from controller.bus import Bus, ReadPlan
-from controller.config import (
+from controller.bus.bus import Bus, ReadPlan
+from controller.daemon.config import (
     Config,
     HealthConfig,
     RefineConfig,
@@ -55,10 +54,7 @@ from controller.config import (
     cycle_wire_time_s,
     health_read_fields,
 )
-from controller.errors import BusLostError, ConfigError
-from controller.gait import Phase, StepExecutor, StepSettings, builtin_gaits
-from controller.health import CORRUPT, MISS, OK, Failure, HealthMonitor
-from controller.learn import (
+from controller.daemon.learn import (
     DEFAULT_BUDGET_S,
     DEFAULT_STEPS,
     DEFAULT_TRIALS,
@@ -69,15 +65,19 @@ from controller.learn import (
     relearn_budget,
     run_learn_job,
 )
-from controller.odometry import Odometer
-from controller.paths import default_state_dir
-from controller.refine import Refiner
-from controller.sdnotify import Notifier
-from controller.segments import ServoMap, make_segments
-from controller.server import CommandError
-from sim.gaits import Gait, regressive_wave, two_motion_gait
-from sim.kinematics import contact_angle_deg
-from sim.params import RobotParams
+from controller.daemon.paths import default_state_dir
+from controller.daemon.refine import Refiner
+from controller.daemon.sdnotify import Notifier
+from controller.daemon.server import CommandError
+from controller.robot.health import CORRUPT, MISS, OK, Failure, HealthMonitor
+from controller.robot.odometry import Odometer
+from controller.robot.segments import ServoMap, make_segments
+from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
+from wormcore import protocol as proto
+from wormcore.errors import BusLostError, ConfigError
+from wormcore.gaits import Gait, regressive_wave, two_motion_gait
+from wormcore.kinematics import contact_angle_deg
+from wormcore.params import RobotParams
 
 log = structlog.get_logger(__name__)
 
@@ -213,7 +213,7 @@ class RuntimeSettings:
 
     params: RobotParams  # the onboard model: geometry, servo spec, the nominal course
     servo_map: ServoMap
-    period_s: float  # the control period (``controller.config.control_period_s``)
+    period_s: float  # the control period (``controller.daemon.config.control_period_s``)
     wire_time_s: float  # line time of the longest cycle
     read_fields: tuple[str, ...]
     health_fields: tuple[str, ...]  # the round-robin read, temperature and voltage too
@@ -855,7 +855,7 @@ class Runtime:
     # ------------------------------------------------------------------------- refinement
 
     def _start_refining(self) -> None:
-        """Keep learning the resumed gait from measured steps (``controller.refine``). The
+        """Keep learning the resumed gait from measured steps (``controller.daemon.refine``). The
         tables are read from the gait's file in a thread; the gait is walked meanwhile."""
         self._stop_refining()
         gait, working = self.gait, self.working
@@ -922,8 +922,8 @@ class Runtime:
 
     async def _save_refined(self, refiner: Refiner) -> None:
         """Save the refined tables, walking the gait switched to, as the working set's gait."""
+        from learning.runs import TrainConfig, TrainResult  # noqa: PLC0415
         from learning.store import save_result  # noqa: PLC0415
-        from learning.training import TrainConfig, TrainResult  # noqa: PLC0415
 
         arrays = refiner.arrays()
         cycle = list(refiner.cycle)
@@ -1359,7 +1359,8 @@ class Runtime:
         return {"cleared": cleared, "working_segments": list(self.working)}
 
     async def _cmd_learn(self, args: dict[str, Any]) -> dict[str, Any]:
-        """Learn a gait over the working segments in a worker process (see controller.learn)."""
+        """Learn a gait over the working segments in a worker process (see
+        controller.daemon.learn)."""
         self._check_args(args, {"budget_s": (int, float), "trials": (int,), "steps": (int,)})
         if self.learn_job is not None and self.learn_job.state == "running":
             raise CommandError("refused", "a gait is being learned already; see status")

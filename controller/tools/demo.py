@@ -23,15 +23,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from controller.cliutil import OneLineParser
-from controller.wormctl import request_sync, wait_for_daemon
+from controller.tools.wormctl import request_sync, wait_for_daemon
+from wormcore.cliutil import OneLineParser
 
 STARTUP_TIMEOUT_S = 30.0
 
 
 def _wormctl(socket: Path, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "controller.wormctl", "--socket", str(socket), *args],
+        [sys.executable, "-m", "controller.tools.wormctl", "--socket", str(socket), *args],
         capture_output=True,
         text=True,
         check=False,
@@ -78,7 +78,7 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
     command = [
         sys.executable,
         "-m",
-        "controller.daemon",
+        "controller.daemon.main",
         "--sim",
         "--socket",
         str(socket),

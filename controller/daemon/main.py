@@ -5,12 +5,13 @@
 Start-up, in this order, so that nothing touches the servos before the daemon knows it is the
 only one and its config is sound:
 
-1. the config (``controller.config``; a bad one: one line on stderr, exit status 2);
-2. logging (``controller.logs``: JSON lines with journald priorities, readable on a terminal);
-3. the socket (``controller.server``): a second daemon on the same socket stops here, exit 1;
+1. the config (``controller.daemon.config``; a bad one: one line on stderr, exit status 2);
+2. logging (``controller.daemon.logs``: JSON lines with journald priorities, readable on a
+terminal);
+3. the socket (``controller.daemon.server``): a second daemon on the same socket stops here, exit 1;
 4. the bus: the serial port, or the in-process simulated robot for ``sim://`` ports (built from
    the ``robot`` and ``sim`` sections of the config);
-5. the runtime (``controller.runtime``): torque on, every servo read, then the control loop;
+5. the runtime (``controller.daemon.runtime``): torque on, every servo read, then the control loop;
    READY=1 to systemd once the loop has run its first cycle.
 
 SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
@@ -33,16 +34,16 @@ from typing import Any
 
 import structlog
 
-from controller.bus import Bus
-from controller.cliutil import EXIT_USAGE, OneLineParser
-from controller.config import Config, load_config, with_overrides
-from controller.errors import ConfigError, WormdError
-from controller.logs import configure_logging
-from controller.paths import default_socket_path
-from controller.runtime import Runtime, RuntimeSettings
-from controller.sdnotify import Notifier
-from controller.server import CommandError, ControlServer
-from controller.transport import SerialOptions, SerialTransport
+from controller.bus.bus import Bus
+from controller.bus.transport import SerialOptions, SerialTransport
+from controller.daemon.config import Config, load_config, with_overrides
+from controller.daemon.logs import configure_logging
+from controller.daemon.paths import default_socket_path
+from controller.daemon.runtime import Runtime, RuntimeSettings
+from controller.daemon.sdnotify import Notifier
+from controller.daemon.server import CommandError, ControlServer
+from wormcore.cliutil import EXIT_USAGE, OneLineParser
+from wormcore.errors import ConfigError, WormdError
 
 log = structlog.get_logger("wormd")
 

@@ -5,7 +5,7 @@ Usage::
     wormctl [--socket PATH] [--json] [--timeout S] COMMAND ...
 
 The options may also follow the command (``wormctl status --json``). Without ``--socket`` the
-daemon is looked for as :func:`controller.paths.client_socket_path` says (``$WORMD_SOCKET``
+daemon is looked for as :func:`controller.daemon.paths.client_socket_path` says (``$WORMD_SOCKET``
 first). ``--timeout`` (default 5 s; for ``learn`` 5 s plus ``--budget-s``) bounds connecting
 and the answer. Exit status: 0 done; 1 the daemon answered ``ok: false`` (refused, bad arguments,
 busy, ...); 2 the daemon cannot be reached (no socket, connection refused, no answer in time,
@@ -44,7 +44,8 @@ without a target clears every fault. Fault injection exists only on the simulato
 one, or a ``wormsim --pty --control PATH`` named by ``sim.control_socket`` (``not_sim``
 otherwise; ``sim_unreachable`` when that socket does not answer).
 
-``watch`` is answered by the server itself (see :mod:`controller.server`): after its reply every
+``watch`` is answered by the server itself (see :mod:`controller.daemon.server`): after its reply
+every
 telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at any time (exit
 0). With ``--json`` the telemetry lines are printed as received (not the watch reply itself).
 
@@ -69,10 +70,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Final, TextIO
 
-from controller.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
-from controller.errors import WormdError
-from controller.paths import client_socket_path
-from controller.server import MAX_LINE_BYTES
+from controller.daemon.paths import client_socket_path
+from controller.daemon.server import MAX_LINE_BYTES
+from wormcore.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
+from wormcore.errors import WormdError
 
 DEFAULT_TIMEOUT_S: Final = 5.0
 EXIT_OK: Final = 0

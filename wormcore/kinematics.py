@@ -67,14 +67,14 @@ Implementations
 ===============
 
 The module-level functions are vectorised (numpy, any shape): the reference formulas, used by the
-batch model in ``sim.batch`` (``weighted_median_columns``, ``pressing_force_n``,
+batch model in ``wormcore.batch`` (``weighted_median_columns``, ``pressing_force_n``,
 ``contact_angle_deg``, ...). ``Body`` is the scalar model of one robot: the same formulas, in the
 same order, on plain Python floats, because numpy's per-call overhead on arrays of a few segments
 made an array-based sub-step cost about 0.4 ms against some 15 us on floats, and the servo
 simulator (``sim.robot``) takes sub-steps every 5 ms tick. Body takes its contact angles from
 ``contact_angle_deg`` itself (one call per wall width, cached); the tests check its friction
 weights against ``friction_weights_n``, its sub-steps against a brute-force minimisation of the
-friction work, and its transitions against ``sim.batch`` (to 1e-9 mm).
+friction work, and its transitions against ``wormcore.batch`` (to 1e-9 mm).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ from typing import Any, overload
 import numpy as np
 import numpy.typing as npt
 
-from sim.params import SERVOS_PER_SEGMENT, Geometry, RobotParams, ServoSpec
+from wormcore.params import SERVOS_PER_SEGMENT, Geometry, RobotParams, ServoSpec
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

@@ -18,7 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from sim.params import SERVOS_PER_SEGMENT
+from wormcore.params import SERVOS_PER_SEGMENT
 
 #: The default sign per position in a segment: near A, near C, far A, far C.
 DEFAULT_SIGNS: tuple[int, int, int, int] = (1, -1, -1, 1)

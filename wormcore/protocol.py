@@ -23,7 +23,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final
 
-from controller.errors import ChecksumError, PacketError, ProtocolError
+from wormcore.errors import ChecksumError, PacketError, ProtocolError
 
 COMMAND_HEADER: Final = b"\xfa\xaf"
 REPLY_HEADER: Final = b"\xfd\xdf"

@@ -2,8 +2,9 @@
 
 ``transition_batch(from, to, params)`` returns, for each row, the tail displacement and the
 duration of the transition from the free angles ``from`` to ``to``: the same numbers as
-``sim.kinematics.Body(params, angles_deg=from).transition(to)`` (tested to 1e-9 mm), computed for
-many rows at once. The physics is documented in ``sim.kinematics``; this module reorganises the
+``wormcore.kinematics.Body(params, angles_deg=from).transition(to)`` (tested to 1e-9 mm), computed
+for
+many rows at once. The physics is documented in ``wormcore.kinematics``; this module reorganises the
 same computation for speed.
 
 Limitation: the course is taken as uniform, of width ``params.course.wall_width_mm``;
@@ -47,7 +48,7 @@ from concurrent.futures.process import BrokenProcessPool
 import numpy as np
 import numpy.typing as npt
 
-from sim.kinematics import (
+from wormcore.kinematics import (
     BoolArray,
     FloatArray,
     Scratch,
@@ -57,7 +58,7 @@ from sim.kinematics import (
     transition_duration_s,
     weighted_median_columns,
 )
-from sim.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
 
 #: Target number of (segment, row, sub-step) elements in one chunk of work.
 DEFAULT_CHUNK_ELEMENTS = 1 << 16
@@ -161,7 +162,7 @@ def _process_pool(size: int) -> ProcessPoolExecutor:
             method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
             context = mp.get_context(method)
             if method == "forkserver":
-                context.set_forkserver_preload(["sim.batch"])
+                context.set_forkserver_preload(["wormcore.batch"])
             pool = ProcessPoolExecutor(max_workers=size, mp_context=context)
             _POOLS[size] = pool
         return pool

@@ -27,7 +27,7 @@ gripping, not a fault: the currents are judged against what the press explains):
 is failed. Failures latch until ``clear``; a suspect segment is ok again after ``window_cycles``
 clean cycles.
 
-A lost bus (the port itself failed, see :class:`controller.errors.BusLostError`) is no evidence
+A lost bus (the port itself failed, see :class:`wormcore.errors.BusLostError`) is no evidence
 about any servo: the reads of a cycle count only once ``end_cycle`` judges them, so the runtime
 drops those of a cycle the loss cut short (``discard_cycle``), feeds nothing while the bus is
 down, and drops the interrupted step's press evidence when it is back (``bus_restored``).
@@ -41,10 +41,10 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from controller.config import HealthConfig
-from controller.protocol import ReplyFlag
-from controller.segments import Segment, ServoMap
-from sim.params import ServoSpec
+from controller.daemon.config import HealthConfig
+from controller.robot.segments import Segment, ServoMap
+from wormcore.params import ServoSpec
+from wormcore.protocol import ReplyFlag
 
 #: Cycles a pressing segment's goal and angle must have stood still before its current is
 #: judged against what the press explains (the servos' setpoints slew; the current follows).

@@ -1,0 +1,1 @@
+"""The daemon: the control loop and its collaborators, config, the socket server, sd_notify."""

@@ -1,0 +1,1 @@
+"""The tools people run against the daemon: ``wormctl`` and the demo."""
