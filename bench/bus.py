@@ -30,9 +30,10 @@ from controller.bus.bus import Bus, BusConfig, ReadPlan
 from controller.bus.transport import SerialTransport
 from sim.clock import ManualClock
 from sim.protocol_sim import register_robot, unregister
-from sim.robot import DEFAULT_CALIBRATION, SimRobot
+from sim.robot import SimRobot
 from wormcore import protocol as p
 from wormcore.gaits import two_motion_gait
+from wormcore.layout import DEFAULT_CALIBRATION
 
 SEGMENTS = 6
 SERVO_IDS = tuple(range(1, 4 * SEGMENTS + 1))

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from learning.baselines import Baseline, baselines
-from learning.mdp import MIN_WORKING_SEGMENTS, GaitMDP
+from learning.mdp import GaitMDP
 from learning.optimum import MAX_OPTIMUM_SEGMENTS, METHODS, CycleResult, optimum
 from learning.policy import greedy_gait
 from learning.qlearning import (
@@ -67,6 +67,7 @@ from learning.store import StoredPolicy, load, save_result
 from wormcore.batch import shutdown_workers
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from wormcore.errors import WormdError
+from wormcore.layout import MIN_WORKING_SEGMENTS
 from wormcore.params import RobotParams
 
 PROG = "wormlearn"

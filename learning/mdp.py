@@ -33,8 +33,6 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Largest state-action table computed densely (6^4 x 6^4 = 1.68 million pairs).
 DENSE_PAIRS_LIMIT = 1 << 21
-#: Fewest working segments peristalsis needs (the paper's premise).
-MIN_WORKING_SEGMENTS = 3
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,14 @@ from sim.faults import Fault, FaultKind, check_targets
 from sim.servo import SimAssumptions, SimServo
 from wormcore.errors import ConfigError
 from wormcore.kinematics import Body
-from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.layout import (
+    DEFAULT_CALIBRATION,
+    SERVO_SLOTS,
+    SERVOS_PER_SEGMENT,
+    JointCalibration,
+    default_servo_ids,
+)
+from wormcore.params import RobotParams
 from wormcore.protocol import (
     BITS_PER_BYTE,
     BROADCAST_ID,
@@ -67,46 +74,6 @@ from wormcore.protocol import (
     TorqueMode,
     return_delay_s,
 )
-
-
-@dataclass(frozen=True)
-class JointCalibration:
-    """How one servo's position follows its segment's angle: ``sign * theta / 2 + offset``."""
-
-    sign: int
-    offset_deg: float = 0.0
-
-    def __post_init__(self) -> None:
-        if self.sign not in (1, -1):
-            raise ValueError(f"sign must be +1 or -1, got {self.sign}")
-
-    def servo_deg(self, segment_angle_deg: float) -> float:
-        """Servo position for a segment angle."""
-        return self.sign * segment_angle_deg * 0.5 + self.offset_deg
-
-    def segment_deg(self, servo_deg: float) -> float:
-        """Segment angle implied by a servo position."""
-        return 2.0 * self.sign * (servo_deg - self.offset_deg)
-
-
-#: Servo order within a segment.
-SERVO_SLOTS: tuple[str, ...] = ("near_a", "near_c", "far_a", "far_c")
-#: The simulator's joint calibration (the controller's default calibration mirrors it): A joints
-#: turn by +theta/2, C joints by -theta/2, mirrored on the far side; offsets 0.
-DEFAULT_CALIBRATION: tuple[JointCalibration, ...] = (
-    JointCalibration(+1),
-    JointCalibration(-1),
-    JointCalibration(-1),
-    JointCalibration(+1),
-)
-
-
-def default_servo_ids(n_segments: int) -> list[list[int]]:
-    """Segment k uses IDs 4k+1 .. 4k+4."""
-    return [
-        [SERVOS_PER_SEGMENT * k + i + 1 for i in range(SERVOS_PER_SEGMENT)]
-        for k in range(n_segments)
-    ]
 
 
 @dataclass(frozen=True)
@@ -258,7 +225,7 @@ class SimRobot:
         self.frame_errors = 0
 
     @staticmethod
-    def _check_ids(ids: list[list[int]], n: int) -> None:
+    def _check_ids(ids: Sequence[Sequence[int]], n: int) -> None:
         if len(ids) != n:
             raise ValueError(f"servo_ids has {len(ids)} segments, the robot has {n}")
         seen: set[int] = set()

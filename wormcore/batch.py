@@ -58,7 +58,8 @@ from wormcore.kinematics import (
     transition_duration_s,
     weighted_median_columns,
 )
-from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.layout import SERVOS_PER_SEGMENT
+from wormcore.params import RobotParams
 
 #: Target number of (segment, row, sub-step) elements in one chunk of work.
 DEFAULT_CHUNK_ELEMENTS = 1 << 16

@@ -86,7 +86,8 @@ from typing import Any, overload
 import numpy as np
 import numpy.typing as npt
 
-from wormcore.params import SERVOS_PER_SEGMENT, Geometry, RobotParams, ServoSpec
+from wormcore.layout import SERVOS_PER_SEGMENT
+from wormcore.params import Geometry, RobotParams, ServoSpec
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

@@ -22,9 +22,6 @@ from typing import overload
 import numpy as np
 import numpy.typing as npt
 
-#: Servos per segment: on each side an active joint A and an active joint C.
-SERVOS_PER_SEGMENT = 4
-
 #: One kilogram-force centimetre in newton metres (1 kgf = 9.80665 N, 1 cm = 0.01 m).
 NM_PER_KGFCM = 0.0980665
 

@@ -50,7 +50,8 @@ from sim.faults import check_targets, load_scenario
 from sim.protocol_sim import parse_url
 from wormcore import protocol as proto
 from wormcore.errors import ConfigError
-from wormcore.params import SERVOS_PER_SEGMENT, Course, Geometry
+from wormcore.layout import SERVOS_PER_SEGMENT
+from wormcore.params import Course, Geometry
 
 __all__ = [
     "HEALTH_FIELDS",

@@ -77,12 +77,11 @@ from wormcore import protocol as proto
 from wormcore.errors import BusLostError, ConfigError
 from wormcore.gaits import Gait, regressive_wave, two_motion_gait
 from wormcore.kinematics import contact_angle_deg
+from wormcore.layout import MIN_WORKING_SEGMENTS
 from wormcore.params import RobotParams
 
 log = structlog.get_logger(__name__)
 
-#: Fewer working segments than this cannot crawl by peristalsis.
-MIN_WORKING_SEGMENTS = 3
 #: The angle the segments rest at (long and thin, clear of the walls).
 REST_DEG = 0.0
 #: How many cycle times the statistics keep (p50/p99 over the last this many cycles).

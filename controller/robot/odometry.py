@@ -23,7 +23,8 @@ import math
 from collections.abc import Sequence
 
 from wormcore.kinematics import contact_angle_deg, weighted_median_scalar
-from wormcore.params import SERVOS_PER_SEGMENT, RobotParams
+from wormcore.layout import SERVOS_PER_SEGMENT
+from wormcore.params import RobotParams
 
 _HALF_RAD_PER_DEG = math.pi / 360.0
 

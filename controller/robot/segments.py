@@ -18,18 +18,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from wormcore.params import SERVOS_PER_SEGMENT
-
-#: The default sign per position in a segment: near A, near C, far A, far C.
-DEFAULT_SIGNS: tuple[int, int, int, int] = (1, -1, -1, 1)
-
-
-def default_servo_ids(n_segments: int) -> tuple[tuple[int, ...], ...]:
-    """Segment k uses IDs 4k+1 .. 4k+4."""
-    return tuple(
-        tuple(SERVOS_PER_SEGMENT * k + i + 1 for i in range(SERVOS_PER_SEGMENT))
-        for k in range(n_segments)
-    )
+from wormcore.layout import DEFAULT_SIGNS, default_servo_ids
 
 
 @dataclass(frozen=True)

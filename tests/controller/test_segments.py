@@ -7,7 +7,7 @@ import math
 import pytest
 
 from controller.robot.segments import GripSensor, ServoMap, ServoReading, make_segments
-from sim.robot import DEFAULT_CALIBRATION
+from wormcore.layout import DEFAULT_CALIBRATION
 
 
 def test_default_map_mirrors_the_simulators_calibration():

@@ -18,9 +18,10 @@ from sim.faults import (
     load_scenario,
     parse_scenario,
 )
-from sim.robot import DEFAULT_CALIBRATION, SimRobot
+from sim.robot import SimRobot
 from wormcore import protocol as p
 from wormcore.errors import ConfigError, ProtocolError
+from wormcore.layout import DEFAULT_CALIBRATION
 from wormcore.params import RobotParams
 
 READ_PRESENT = p.read_block

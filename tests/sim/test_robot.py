@@ -8,15 +8,11 @@ import numpy as np
 import pytest
 
 from sim.clock import ManualClock
-from sim.robot import (
-    DEFAULT_CALIBRATION,
-    JointCalibration,
-    SimRobot,
-    default_servo_ids,
-)
+from sim.robot import SimRobot
 from wormcore import protocol as p
 from wormcore.gaits import two_motion_gait
 from wormcore.kinematics import Body, contact_angle_deg
+from wormcore.layout import DEFAULT_CALIBRATION, JointCalibration, default_servo_ids
 from wormcore.params import Course, RobotParams
 
 WALL_CONTACT_DEG = 73.74  # the paper's 250 mm wall
@@ -53,7 +49,7 @@ def present(robot: SimRobot, servo_id: int) -> p.PresentState:
 
 
 def test_default_ids_and_calibration():
-    assert default_servo_ids(2) == [[1, 2, 3, 4], [5, 6, 7, 8]]
+    assert default_servo_ids(2) == ((1, 2, 3, 4), (5, 6, 7, 8))
     assert [c.sign for c in DEFAULT_CALIBRATION] == [1, -1, -1, 1]
     assert [c.offset_deg for c in DEFAULT_CALIBRATION] == [0.0] * 4
     assert DEFAULT_CALIBRATION[1].servo_deg(40.0) == -20.0
