@@ -38,7 +38,9 @@ import argparse
 import asyncio
 import contextlib
 import json
+import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -124,8 +126,6 @@ async def run_daemon(sections: dict[str, Any], seconds: float, watchers: int) ->
 
 
 def _request_shutdown() -> None:
-    import os  # noqa: PLC0415
-    import signal  # noqa: PLC0415
 
     os.kill(os.getpid(), signal.SIGTERM)  # what systemd does: the daemon's own handler stops it
 

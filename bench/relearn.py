@@ -47,6 +47,10 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from learning.baselines import baselines
+from learning.mdp import GaitMDP
+from learning.optimum import optimum
+
 # Run as a script, this folder comes first on sys.path and its sim.py would shadow the package.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -167,10 +171,6 @@ class Yardsticks:
 
     def __call__(self, working: tuple[int, ...]) -> dict[str, float | None]:
         if working not in self._cache:
-            from learning.baselines import baselines  # noqa: PLC0415
-            from learning.mdp import GaitMDP  # noqa: PLC0415
-            from learning.optimum import optimum  # noqa: PLC0415
-
             started = time.perf_counter()
             mdp = GaitMDP(self.params, working, dense=len(working) <= MAX_OPTIMUM_K)
             reference = max(b.mm_per_step for b in baselines(mdp))

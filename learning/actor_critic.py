@@ -1,142 +1,37 @@
 """Tabular Actor-Critic with a normal-distribution policy per state: the paper's low-memory learner.
 
-The algorithm
-=============
+``train_actor_critic(mdp, config, progress, settings, initial) -> TrainResult`` learns a gait on
+a ``learning.mdp.GaitMDP``: one-step Actor-Critic (Sutton and Barto ch. 13.5) with a Gaussian
+policy (ch. 13.7), Kimura and Kobayashi's normal-distribution form that the paper builds on.
 
-One-step Actor-Critic (Sutton and Barto ch. 13.5) with the Gaussian policy of ch. 13.7, in the
-form of Kimura and Kobayashi's normal-distribution actor-critic that the paper builds on:
+* Critic: a table V(s), TD error ``delta = r + gamma V(s') - V(s)``. The paper's repeat penalty:
+  an action equal to the current state (standing still) gets ``delta = -1``.
+* Actor, two forms (``config.algorithm``, ``FORMS``): ``"actor-critic"``, the paper's, one mean
+  and one deviation per state over the joint action index (memory "states x 2" plus the critic);
+  ``"actor-critic-factored"``, a mean and a deviation per working segment per state over its level
+  index (memory "states x 2 x k" plus the critic). Means and deviations move by the standard
+  Gaussian policy-gradient updates driven by delta; the deviation is clipped under a schedule
+  that falls from ``sigma_init`` to ``sigma_min`` by ``SCHEDULE_END`` of the trials.
+* A sample becomes an action index by rounding, with the axis ends handled as ``BOUNDARIES``
+  says (``BOUNDARY``: reflect for the joint form, wrap for the factored form).
+* Before a state acts it may copy the actor of a much better neighbouring state (one segment one
+  level away; ``imitate_margin``, ``IMITATE_MAX_SPACING_DEG``): a departure from the paper.
+* Rewards: ``mm_per_step`` pays the tail's displacement / ``config.reward_scale_mm``;
+  ``mm_per_s`` pays ``(displacement - rho * duration) / reward_scale_mm`` with rho the best mm/s
+  of a greedy cycle so far (Dinkelbach), updated every ``RHO_EVERY_TRIALS`` trials.
+* ``config.parallel_episodes`` = P episodes run in lockstep on the same tables; a state shared by
+  several in one step gets the mean of their updates. P = 1 is the paper's sequential form.
+  ``config.trials`` episodes of ``config.steps`` steps in all, from the all-contracted state 0.
 
-* Critic: a table V(s). After a step s -a-> s' with reward r the TD error is
-  ``delta = r + gamma V(s') - V(s)`` and ``V(s) += critic_step * delta``.
-* Actor: per state a normal distribution, a mean ``mu`` and a deviation ``sigma``. A step samples
-  ``x ~ N(mu, sigma)`` and turns it into an action index (see "From x to an action"). The TD
-  error scores the sample: the log-likelihood gradients of the density are ``(x - mu) / sigma^2``
-  and ``((x - mu)^2 - sigma^2) / sigma^3``; scaled by ``sigma^2`` (the usual normalisation: the
-  step no longer depends on the units of the action axis)::
+``ActorCriticSettings`` holds the learner's numbers (``from_config`` derives them from the
+config). ``initial`` (a warm start, ``learning.warm``) gives the starting ``mean`` and ``value``
+tables. Outcomes come from the MDP's dense tables (k <= 4) or an ``OutcomeCache``; the tables
+are float64 unless that exceeds ``TABLE_BUDGET_BYTES``, then compact (float32 means and values,
+float16 deviations). The greedy gait is read off the means by ``learning.policy``. Every run is
+reproducible bit for bit from ``config.seed``.
 
-      mu    += actor_step * delta * (x - mu)                          (then clipped to the axis)
-      sigma += sigma_step * delta * ((x - mu)^2 - sigma^2) / sigma    (then clipped to the bounds)
-
-  A sample that did better than the critic expected (delta > 0) pulls the mean toward itself and
-  widens the distribution if it lay beyond one deviation, narrows it if within; a worse one does
-  the opposite. ``actor_step * delta`` is clipped to [-1, 1] so that one sample never throws the
-  mean past itself.
-* The paper's repeat penalty: when the action repeats the previous action, ``delta = -1``. The
-  previous action is the current state here (the next state is the action), so repeating means
-  standing still, a = s (which also moves the robot by exactly 0 and earns no reward).
-
-Two forms of the actor (``config.algorithm``):
-
-* ``"actor-critic"``, the paper's: one mean and one deviation per state over the JOINT action
-  index, a real number in [0, n_actions - 1]: memory "states x 2" plus the critic.
-* ``"actor-critic-factored"``: per state a mean and a deviation for each working segment over its
-  level index 0..L-1. The joint density is the product of the k factors, and each factor gets the
-  update above with the common TD error: that is exactly the gradient of the product's
-  log-likelihood. Memory "states x 2 x k" plus the critic.
-
-The greedy action (``learning.policy``) is the rounded mean: of the joint index, or of each
-segment's level. Following greedy actions from the start state ends in a cycle, the learned gait.
-
-From x to an action
--------------------
-The paper rounds a sample to the nearest index. What to do with samples beyond the ends matters
-more than it seems: *clipping* them piles the mass of a wide distribution onto the two end
-indices, so the learner over-visits "all segments at 0 deg" and "all at 100 deg" and builds its
-gait around them; *reflecting* them (a wall half an index beyond each end) makes a wide
-distribution uniform, as the paper intends, but doubles the end bins of a narrow one (a mean on an
-end level lands on it twice as often as a mean on an inner level lands on its own). An on-policy
-learner values an action together with its exploration noise, so it comes to prefer the less noisy
-end levels: the factored learner with reflection settles on a 0/100 deg gait at 85 % of the
-3-segment optimum in every seed tried. *Wrapping* (round, then modulo the axis length) gives every
-index the same neighbourhood of noise, and is the factored form's default. The joint form's axis
-has only two ends among 6^k indices, and reflection keeps them next to physically similar
-actions: it is the joint form's default (``BOUNDARY``). The mean itself stays clipped to
-[0, n - 1], so the greedy action is unaffected. The action is a deterministic function of x, so the
-score-function gradient of the density of x stays an unbiased estimate of the gradient of the
-expected return under any of these mappings (``BOUNDARIES``; ``settings.boundary`` selects one).
-
-Step sizes and the deviation schedule
--------------------------------------
-``config.alpha`` is the critic's step size, as in the paper's TD update. The actor's mean moves with
-``alpha * ACTOR_STEP_RATIO`` and its deviation with ``alpha * SIGMA_STEP_RATIO``. With the mean's
-step as large as the critic's, the mean jumps most of the way to every lucky sample and the search
-never settles (see ``bench/learning.py`` for the measurements behind every default). The
-deviation's gradient, a single-sample estimate of a second moment, is mostly noise: a
-multiplicative random walk whose drift (about -(step delta)^2 per update) collapses sigma within a
-few hundred visits of a state whatever the rewards say. So sigma follows a schedule and its
-gradient only refines it: a ceiling that falls geometrically from ``sigma_init`` at the first trial
-to ``sigma_min`` at ``SCHEDULE_END`` of the trials and stays there; sigma is clipped to
-[sigma_min, ceiling]. (The paper: "The standard deviation becomes smaller at every updating ...
-finally ... the algorithm comes to output one value".) ``sigma_init`` (``config.sigma_init``)
-defaults to half the axis: near-uniform actions at the start, as the paper wants; ``sigma_min``
-(``config.sigma_min``) to 0.3, at which ~10 % of a segment's samples leave the mean's level.
-
-Copying a better neighbour's policy
------------------------------------
-A tabular learner knows nothing about a state it has not learned in, and this bites on many
-segments. A good gait is a 2-cycle A <-> B; improving it means changing one segment of B (say),
-which needs both A -> B' and B' -> A. A samples B' often enough, but the critic sees B' through
-B''s own policy, learned (if at all) as a local search around its random initial mean with the
-small late-training sigma, which does not find its way back to A: V(B') stays low, A keeps going
-to B, and the gait is stuck (6 segments: 23-35 mm/step over the settings tried, although a few
-single-level changes lead from each of those gaits to 39.7 mm/step). Hence, before a state acts,
-it takes over the actor (mean and deviation; the critic keeps its own value) of its best
-*neighbour* - a state that differs in one working segment by one level - when that neighbour's
-value exceeds its own by more than ``imitate_margin`` (reward units; 0 turns this off), unless the
-neighbour's greedy action is the state itself (copied, it would stand still). States one level
-apart are physically almost alike, so the neighbour's policy is a good guess, and the critic then
-judges it; the copy is repeated for as long as the neighbour stays that much better, so a state
-that cannot live up to its neighbour's value keeps its neighbour's policy. On 6 segments this lifts
-the factored form to 39.7 mm/step in every seed tried (0-4); on 3 segments it helps the joint form
-and does not hurt the factored one at its larger default margin (``IMITATE_MARGIN``). The
-premise fails when adjacent levels are far apart (with levels 0 and 100 deg the copies make the
-joint form stand still), so by default it is on only when no two adjacent levels are more than
-``IMITATE_MAX_SPACING_DEG`` apart. It is a departure from the paper's purely tabular learner (a
-little generalisation across states), documented as such.
-
-Which form converges
---------------------
-The factored form (``bench/learning.py`` has the figures): on 3 and 4 segments its greedy gait is
-the exact mm/step optimum in most seeds and its median is within a few per cent of the mm/s
-optimum; on 6 segments it finds a 39.7 mm/step gait, faster than the paper's two-motion gait.
-The paper's joint form does well on 3 segments (~98 % of the optimum) and passably on 4 (~92 %),
-but not on 6 (~29 mm/step) nor for mm/s: a Gaussian over the joint index explores the tail
-segment at a small deviation and the head segment only at a deviation of thousands of indices,
-so once the deviation is small it can no longer change any segment but the tail.
-
-Rewards
--------
-* ``objective="mm_per_step"``: the progress toward the target, ``d_{t-1} - d_t``, which is the
-  tail's displacement, divided by ``config.reward_scale_mm``.
-* ``objective="mm_per_s"``: the speed of a gait is a ratio (displacement over time along the
-  cycle). The reward is Dinkelbach's parametric form ``(displacement - rho * duration) /
-  reward_scale_mm``, with rho the best mm/s of any greedy cycle read off the actor so far (every
-  ``RHO_EVERY_TRIALS`` trials; rho = 0 at first, where the reward is the plain displacement).
-  Each rho is the exact speed of a real cycle, so rho never exceeds the optimum; a gait whose mean
-  of ``displacement - rho * duration`` is positive is faster than rho (Dinkelbach's lemma), so the
-  learner keeps climbing while rho rises toward the optimum, where the best gait's mean is 0. This
-  is the semi-Markov average-reward construction (reward minus rate times holding time), with the
-  rate taken from the best gait found rather than from the noisy exploring policy.
-
-Episodes in lockstep
---------------------
-``config.parallel_episodes`` = P episodes run side by side: every lockstep step samples all P
-actions from the current tables, looks their outcomes up in one batch (the misses computed in one
-``transition_batch`` call), and applies all P updates at once. A state that several episodes occupy
-in the same step gets the *mean* of their updates (a minibatch; the sums are taken in the order of
-a stable sort of the episodes by state, so the result is deterministic), so its step size does not
-grow with the number of episodes that share it. P = 1 is the paper's sequential form exactly.
-``config.trials`` episodes of ``config.steps`` steps are run in all, whatever P is, all from the
-all-contracted state 0; trial i of the result is episode i % P of round i // P.
-
-Outcomes and memory
--------------------
-Outcomes come from the MDP's dense tables when it has them (k <= 4) and otherwise from an
-``OutcomeCache``, an open-addressing hash table in numpy arrays that computes each distinct
-transition once. The tables are float64 unless that would exceed ``TABLE_BUDGET_BYTES``; then
-they are stored compactly (means and values float32, deviations float16: the deviation only sets
-the exploration scale, three significant digits are plenty), which keeps the 6-segment factored
-form at 1.87 MB instead of 4.85 MB.
+docs/learning.md explains the updates and why each device is there; EXPERIMENTS.md has the
+figures.
 """
 
 from __future__ import annotations

@@ -43,6 +43,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm  # type: ignore[import-untyped, unused-ignore]
+
 from learning.baselines import Baseline, baselines
 from learning.mdp import GaitMDP
 from learning.optimum import MAX_OPTIMUM_SEGMENTS, METHODS, CycleResult, optimum
@@ -325,7 +327,6 @@ def progress_bar(total: int, label: str) -> Iterator[Progress | None]:
         yield None
         return
     # Imported here: only a terminal shows a bar. tqdm ships no type hints.
-    from tqdm import tqdm  # type: ignore[import-untyped, unused-ignore]  # noqa: PLC0415
 
     with tqdm(total=total, desc=label, unit="trial", file=sys.stderr) as bar:
 

@@ -42,6 +42,7 @@ from sim.clock import MonotonicClock
 from sim.control import ControlServer
 from sim.faults import check_targets, load_scenario
 from sim.robot import SimRobot
+from sim.scenario import main as scenario_main
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from wormcore.errors import ConfigError
 from wormcore.params import Course, RobotParams
@@ -133,8 +134,6 @@ def _error(message: str) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     arguments = list(sys.argv[1:] if argv is None else argv)
     if arguments[:1] == ["scenario"]:  # the fault harness (sim.scenario)
-        from sim.scenario import main as scenario_main  # noqa: PLC0415 - it drives wormd
-
         return scenario_main(arguments[1:])
     args = build_parser().parse_args(arguments)
     if not args.pty:

@@ -91,8 +91,14 @@ from typing import Any
 
 import yaml
 
+from controller.daemon.config import config_from_mapping, control_period_s
+from controller.tools.wormctl import request_sync, wait_for_daemon
+from learning.mdp import GaitMDP
+from learning.optimum import optimum
 from sim.faults import fault_from_dict
+from wormcore.cliutil import EXIT_USAGE, OneLineParser
 from wormcore.errors import ConfigError
+from wormcore.params import RobotParams
 
 SCENARIO_KEYS = {
     "name",
@@ -191,14 +197,12 @@ def _check_fault(path: Path, i: int, fault: object) -> None:
 
 def period_s(segments: int) -> float:
     """The control period (s) of a robot of ``segments`` segments by default: its run's clock."""
-    from controller.daemon.config import config_from_mapping, control_period_s  # noqa: PLC0415
 
     return control_period_s(config_from_mapping({"robot": {"segments": segments}}))
 
 
 def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> dict[str, Any]:
     """Run one scenario; returns its result record."""
-    from controller.tools.wormctl import request_sync, wait_for_daemon  # noqa: PLC0415
 
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
@@ -551,9 +555,6 @@ def fault_onsets(
 @functools.cache
 def optimum_mm_per_step(segments: int, working: tuple[int, ...]) -> float:
     """The exact optimum's model speed over ``working`` (computable up to four segments)."""
-    from learning.mdp import GaitMDP  # noqa: PLC0415
-    from learning.optimum import optimum  # noqa: PLC0415
-    from wormcore.params import RobotParams  # noqa: PLC0415
 
     return optimum(GaitMDP(RobotParams(n_segments=segments), working)).mm_per_step
 
@@ -679,7 +680,6 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from wormcore.cliutil import EXIT_USAGE, OneLineParser  # noqa: PLC0415
 
     parser = OneLineParser(prog="wormsim scenario", description="Run fault scenarios.")
     parser.add_argument("files", nargs="+", type=Path, metavar="FILE")

@@ -28,6 +28,13 @@ from typing import Any
 
 import structlog
 
+from learning.baselines import baselines
+from learning.learners import train
+from learning.mdp import GaitMDP
+from learning.policy import greedy_gait
+from learning.runs import TrainConfig, recommended_parallel_episodes
+from learning.store import load, save_result
+from learning.warm import WARM_SIGMA_INIT, follow_cycle, gait_policy, project_policy
 from wormcore.gaits import Gait
 from wormcore.params import RobotParams
 
@@ -95,8 +102,6 @@ RELEARN_RATES: dict[int, tuple[float, float]] = {
 
 def relearn_parallel(working_segments: int) -> int:
     """Episodes run side by side when relearning over ``working_segments``."""
-    from learning.runs import recommended_parallel_episodes  # noqa: PLC0415
-
     width = RELEARN_PARALLEL.get(working_segments)
     return recommended_parallel_episodes(working_segments) if width is None else width
 
@@ -124,9 +129,6 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
     file without tables, a corrupt file) falls back to the gait, and a gait off the levels to a
     cold start. Runs in the worker.
     """
-    from learning.store import load  # noqa: PLC0415 - the worker imports what it needs
-    from learning.warm import gait_policy, project_policy  # noqa: PLC0415
-
     passed_over: list[str] = []
     tables: dict[str, Any] | None = None
     source: str | None = None
@@ -139,8 +141,6 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
             passed_over.append(f"policy {warm.policy_path}: {exc}")
     if tables is None:
         try:
-            from wormcore.gaits import Gait  # noqa: PLC0415
-
             cycle = mdp.gait_states(Gait(warm.gait_name, warm.cycle_deg))
             tables, source = gait_policy(mdp, cycle), f"gait {warm.gait_name}"
         except ValueError as exc:
@@ -149,8 +149,6 @@ def warm_tables(mdp: Any, warm: WarmStart) -> tuple[dict[str, Any] | None, str |
         # what the robot knew may walk slower over the segments left than a reference gait laid
         # onto them (the six-segment gait loses its tail's press when the tail fails): the
         # learner starts from the fastest
-        from learning.baselines import baselines  # noqa: PLC0415
-        from learning.policy import greedy_gait  # noqa: PLC0415
 
         _path, cycle = greedy_gait("actor-critic-factored", tables, mdp, 1)
         walks = mdp.cycle_speed(cycle)[0]
@@ -194,13 +192,6 @@ def learn_in_worker(
     kept: a short relearning run can then never leave the robot slower than a known gait.
     ``warm``: start from what the robot knew (``warm_tables``) with a narrow deviation.
     """
-    from learning.baselines import baselines  # noqa: PLC0415 - the worker imports what it needs
-    from learning.learners import train  # noqa: PLC0415
-    from learning.mdp import GaitMDP  # noqa: PLC0415
-    from learning.runs import TrainConfig, recommended_parallel_episodes  # noqa: PLC0415
-    from learning.store import save_result  # noqa: PLC0415
-    from learning.warm import WARM_SIGMA_INIT, follow_cycle  # noqa: PLC0415
-
     mdp = GaitMDP(params, working, dense=False)  # only the transitions visited: quick starts
     initial, warm_source, passed_over = (None, None, []) if warm is None else warm_tables(mdp, warm)
     alpha, gamma = (
@@ -426,8 +417,6 @@ def load_stored_gaits(
 ) -> tuple[dict[str, Gait], set[str], list[dict[str, str]]]:
     """The gaits in ``state_dir`` learned for this robot, the names of those among them that
     online refinement wrote (``controller.daemon.refine``), and the files that were refused."""
-    from learning.mdp import GaitMDP  # noqa: PLC0415
-    from learning.store import load  # noqa: PLC0415
 
     gaits: dict[str, Gait] = {}
     refined: set[str] = set()

@@ -41,7 +41,8 @@ from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime, RuntimeSettings
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.server import CommandError, ControlServer
+from controller.daemon.server import ControlServer
+from wormcore.wire import CommandError
 from wormcore.cliutil import EXIT_USAGE, OneLineParser
 from wormcore.errors import ConfigError, WormdError
 

@@ -68,7 +68,7 @@ from controller.daemon.learn import (
 from controller.daemon.paths import default_state_dir
 from controller.daemon.refine import Refiner
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.server import CommandError
+from wormcore.wire import CommandError
 from controller.robot.health import CORRUPT, MISS, OK, Failure, HealthMonitor
 from controller.robot.odometry import Odometer
 from controller.robot.segments import ServoMap, make_segments

@@ -50,49 +50,27 @@ from typing import Any, Final, TypeAlias
 import structlog
 
 from wormcore.errors import WormdError
+from wormcore.wire import (
+    MAX_LINE_BYTES,
+    MAX_SOCKET_PATH_BYTES,
+    CommandError,
+    ErrorCode,
+    encode_line,
+    error_reply,
+)
 
 log = structlog.get_logger(__name__)
 
 PROTOCOL_VERSION: Final = 1
-#: The longest line either side may send, not counting the newline.
-MAX_LINE_BYTES: Final = 65536
 #: How long a client may leave a reply or telemetry unread before it is disconnected.
 WRITE_TIMEOUT_S: Final = 5.0
 #: How long start() waits for whatever holds an existing socket path to answer.
 PROBE_TIMEOUT_S: Final = 1.0
 #: How long closing a connection may wait for its last bytes to leave.
 CLOSE_TIMEOUT_S: Final = 1.0
-#: sun_path is 108 bytes on Linux, including the terminating NUL.
-MAX_SOCKET_PATH_BYTES: Final = 107
-
-BAD_JSON: Final = "bad_json"
-BAD_REQUEST: Final = "bad_request"
-UNKNOWN_COMMAND: Final = "unknown_command"
-BAD_ARGS: Final = "bad_args"
-REFUSED: Final = "refused"
-NOT_SIM: Final = "not_sim"
-INTERNAL: Final = "internal"
-LINE_TOO_LONG: Final = "line_too_long"
-BUSY: Final = "busy"
-ERROR_CODES: Final = frozenset(
-    {BAD_JSON, BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGS, REFUSED, NOT_SIM, INTERNAL}
-    | {LINE_TOO_LONG, BUSY}
-)
 
 #: The command the server answers itself.
 WATCH: Final = "watch"
-
-
-class CommandError(WormdError):
-    """A request that cannot be carried out; becomes an ``ok: false`` reply with this code."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
-
-    def to_json(self) -> dict[str, str]:
-        return {"code": self.code, "message": _one_line(self.message)}
 
 
 class AlreadyRunningError(WormdError):
@@ -113,36 +91,6 @@ class _ClientGoneError(Exception):
     """The connection is over (closed, reset, or the client stopped reading)."""
 
 
-def _one_line(text: str) -> str:
-    return " ".join(text.split()) if "\n" in text or "\r" in text else text
-
-
-def _finite(obj: Any) -> Any:
-    """A copy with NaN and infinities replaced by null, which JSON cannot carry."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {key: _finite(value) for key, value in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(value) for value in obj]
-    return obj
-
-
-def encode_line(obj: Any) -> bytes:
-    """One protocol line: compact ASCII JSON and a newline (non-finite floats become null).
-
-    Raises TypeError or ValueError for what JSON cannot carry.
-    """
-    try:
-        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        try:
-            text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
-        except RecursionError:
-            raise ValueError("circular reference") from None
-    return text.encode("ascii") + b"\n"
-
-
 def _json_type(value: Any) -> str:
     if value is None:
         return "null"
@@ -155,10 +103,6 @@ def _json_type(value: Any) -> str:
     if isinstance(value, list):
         return "an array"
     return "an object"
-
-
-def error_reply(request_id: Any, code: str, message: str) -> dict[str, Any]:
-    return {"id": request_id, "ok": False, "error": {"code": code, "message": _one_line(message)}}
 
 
 class _Client:
@@ -416,13 +360,13 @@ class ControlServer:
             writer.transport.abort()
             return
         if len(self._clients) >= self.max_clients:
-            self._errors[BUSY] += 1
+            self._errors[ErrorCode.BUSY] += 1
             log.warning("refused a client: too many", max_clients=self.max_clients)
             message = (
                 f"wormd is busy: {len(self._clients)} clients are connected, the limit is "
                 f"{self.max_clients}; try again later"
             )
-            writer.write(encode_line(error_reply(None, BUSY, message)))
+            writer.write(encode_line(error_reply(None, ErrorCode.BUSY, message)))
             await self._close_writer(writer)
             return
         self._connections += 1
@@ -465,10 +409,12 @@ class ControlServer:
                 # StreamReader raises this once the buffer holds more than `limit` bytes without
                 # a newline (or the newline comes after that); it does not consume the buffer.
                 self._oversized_lines += 1
-                self._errors[LINE_TOO_LONG] += 1
+                self._errors[ErrorCode.LINE_TOO_LONG] += 1
                 log.warning("request line too long; closing the connection", client=client.number)
                 message = f"request line longer than {MAX_LINE_BYTES} bytes; closing the connection"
-                await self._send(client, encode_line(error_reply(None, LINE_TOO_LONG, message)))
+                await self._send(
+                    client, encode_line(error_reply(None, ErrorCode.LINE_TOO_LONG, message))
+                )
                 return
             if not line.strip():
                 continue
@@ -523,35 +469,39 @@ class ControlServer:
         try:
             text = line.decode("utf-8")
         except UnicodeDecodeError as exc:
-            return self._error(None, BAD_JSON, f"request is not UTF-8 (byte {exc.start})"), None
+            return self._error(
+                None, ErrorCode.BAD_JSON, f"request is not UTF-8 (byte {exc.start})"
+            ), None
         try:
             request = json.loads(text)
         except RecursionError:
-            return self._error(None, BAD_JSON, "request is not JSON: nested too deeply"), None
+            return self._error(
+                None, ErrorCode.BAD_JSON, "request is not JSON: nested too deeply"
+            ), None
         except ValueError as exc:
-            return self._error(None, BAD_JSON, f"request is not JSON: {exc}"), None
+            return self._error(None, ErrorCode.BAD_JSON, f"request is not JSON: {exc}"), None
         if not isinstance(request, dict):
             message = (
                 f'a request is a JSON object like {{"id": 1, "cmd": "status"}}, '
                 f"got {_json_type(request)}"
             )
-            return self._error(None, BAD_REQUEST, message), None
+            return self._error(None, ErrorCode.BAD_REQUEST, message), None
         request_id = request.get("id")
         if "cmd" not in request:
-            return self._error(request_id, BAD_REQUEST, 'the request has no "cmd"'), None
+            return self._error(request_id, ErrorCode.BAD_REQUEST, 'the request has no "cmd"'), None
         cmd = request["cmd"]
         if not isinstance(cmd, str) or not cmd:
             message = f'"cmd" must be a non-empty string, got {_json_type(cmd)}'
-            return self._error(request_id, BAD_REQUEST, message), None
+            return self._error(request_id, ErrorCode.BAD_REQUEST, message), None
         args = request.get("args")
         if args is None:
             args = {}
         elif not isinstance(args, dict):
             message = f'"args" must be a JSON object, got {_json_type(args)}'
-            return self._error(request_id, BAD_REQUEST, message), None
+            return self._error(request_id, ErrorCode.BAD_REQUEST, message), None
         if cmd not in self._known:
             message = f"unknown command {cmd!r}; known: {', '.join(sorted(self._known))}"
-            return self._error(request_id, UNKNOWN_COMMAND, message), None
+            return self._error(request_id, ErrorCode.UNKNOWN_COMMAND, message), None
         if cmd == WATCH:
             return self._answer_watch(request_id, args)
         try:
@@ -570,16 +520,16 @@ class ControlServer:
         unknown = sorted(set(args) - {"hz"})
         if unknown:
             message = f"watch: unknown argument {unknown[0]!r}; it takes only hz"
-            return self._error(request_id, BAD_ARGS, message), None
+            return self._error(request_id, ErrorCode.BAD_ARGS, message), None
         hz = args.get("hz")
         if hz is None:
             return {"id": request_id, "ok": True, "result": {"watching": True, "hz": None}}, 0.0
         if isinstance(hz, bool) or not isinstance(hz, int | float) or not 0 < hz < math.inf:
             message = f"watch: hz must be a number > 0, got {json.dumps(hz)}"
-            return self._error(request_id, BAD_ARGS, message), None
+            return self._error(request_id, ErrorCode.BAD_ARGS, message), None
         return {"id": request_id, "ok": True, "result": {"watching": True, "hz": hz}}, 1.0 / hz
 
-    def _error(self, request_id: Any, code: str, message: str) -> dict[str, Any]:
+    def _error(self, request_id: Any, code: ErrorCode, message: str) -> dict[str, Any]:
         self._errors[code] += 1
         return error_reply(request_id, code, message)
 
@@ -587,7 +537,7 @@ class ControlServer:
         detail = str(exc).splitlines()[0] if str(exc) else ""
         what = f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
         message = f"internal error in {cmd!r} ({what}); the daemon's log has the details"
-        return self._error(request_id, INTERNAL, message)
+        return self._error(request_id, ErrorCode.INTERNAL, message)
 
     def _encode_reply(self, reply: dict[str, Any]) -> bytes:
         try:
@@ -595,11 +545,11 @@ class ControlServer:
         except (TypeError, ValueError) as exc:
             log.error("a command's result is not JSON-able", cmd_id=reply.get("id"), error=str(exc))
             message = f"internal error: the result is not JSON-able ({exc})"
-            return encode_line(self._error(reply.get("id"), INTERNAL, message))
+            return encode_line(self._error(reply.get("id"), ErrorCode.INTERNAL, message))
         if len(data) > MAX_LINE_BYTES + 1:
             log.error("a command's result is too long", bytes=len(data), limit=MAX_LINE_BYTES)
             message = f"internal error: the result is {len(data)} bytes, over the line limit"
-            return encode_line(self._error(reply.get("id"), INTERNAL, message))
+            return encode_line(self._error(reply.get("id"), ErrorCode.INTERNAL, message))
         return data
 
     # ---- telemetry -----------------------------------------------------------------------

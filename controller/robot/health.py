@@ -41,10 +41,10 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from controller.daemon.config import HealthConfig
 from controller.robot.segments import Segment, ServoMap
 from wormcore.params import ServoSpec
 from wormcore.protocol import ReplyFlag
+from wormcore.settings import Section, spec
 
 #: Cycles a pressing segment's goal and angle must have stood still before its current is
 #: judged against what the press explains (the servos' setpoints slew; the current follows).
@@ -52,6 +52,61 @@ SETTLED_CYCLES = 2
 #: What a read can end in.
 OK, MISS, CORRUPT = "ok", "miss", "corrupt"
 SUSPECT_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.BAD_PACKET
+
+
+@dataclass(frozen=True)
+class HealthConfig(Section):
+    """When a servo or segment counts as failed (the ``health`` config section)."""
+
+    dead_missed_cycles: int = field(
+        default=3, metadata=spec("replies missed in a row that fail a servo", low=1)
+    )
+    window_cycles: int = field(
+        default=50, metadata=spec("cycles over which lost replies are counted", low=2)
+    )
+    intermittent_fail_fraction: float = field(
+        default=0.2,
+        metadata=spec(
+            "fraction of lost replies in the window that fails a servo",
+            low=0.0,
+            low_open=True,
+            high=1.0,
+        ),
+    )
+    stuck_deg: float = field(
+        default=10.0,
+        metadata=spec(
+            "a servo this far from its siblings' angle (or a segment from its "
+            "goal while contracting) is not moving",
+            low=0.0,
+            low_open=True,
+        ),
+    )
+    stuck_cycles: int = field(default=2, metadata=spec("cycles of that before the verdict", low=1))
+    weak_ratio: float = field(
+        default=0.7,
+        metadata=spec(
+            "a pressing servo's load current below this fraction of its siblings' is weak",
+            low=0.0,
+            low_open=True,
+            high=1.0,
+        ),
+    )
+    press_min_load_ma: float = field(
+        default=300.0,
+        metadata=spec("siblings' load current above which a weak verdict is possible", low=0.0),
+    )
+    limit_margin_deg: float = field(
+        default=12.0,
+        metadata=spec(
+            "a segment opening to the limit without load fails only if the others "
+            "find the wall this far inside its reach",
+            low=0.0,
+        ),
+    )
+    step_evidence: int = field(
+        default=1, metadata=spec("steps of grip evidence that fail a segment", low=1)
+    )
 
 
 @dataclass(frozen=True)

@@ -10,15 +10,251 @@ Gripping is sensed as the paper does, from current: a segment grips when the mea
 servos has been above the grip threshold for ``confirm_cycles`` consecutive readings, and stops
 gripping when it falls below the (lower) release current: hysteresis, so a current hovering at
 the threshold does not flicker.
+
+The settings of both are here: :class:`RobotConfig` (the ``robot`` config section: segments,
+servo IDs, signs, calibration, geometry) and :class:`GripConfig` (the ``grip`` section).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Final
 
-from wormcore.layout import DEFAULT_SIGNS, default_servo_ids
+from wormcore import protocol as proto
+from wormcore.layout import DEFAULT_SIGNS, SERVO_SLOTS, SERVOS_PER_SEGMENT, default_servo_ids
+from wormcore.params import Geometry
+from wormcore.settings import KeyPathError, Section, dotted, show, spec
+
+#: The slots of a segment as messages name them: near A, near C, far A, far C.
+SLOT_NAMES: Final[tuple[str, ...]] = tuple(
+    f"{side} {joint.upper()}" for side, joint in (slot.split("_") for slot in SERVO_SLOTS)
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings: the robot and grip config sections
+
+
+@dataclass(frozen=True)
+class ServoCalibration(Section):
+    """How one servo's goal follows its segment's angle: ``sign * theta / 2 + offset_deg``."""
+
+    sign: int | None = field(
+        default=None,
+        metadata=spec(
+            "+1 or -1; null: the default sign of the servo's position in its segment",
+            choices=(1, -1),
+            expected="+1 or -1 (or null: the default sign of its position)",
+        ),
+    )
+    offset_deg: float = field(
+        default=0.0,
+        metadata=spec(
+            "servo position (deg) at which the segment's angle is 0; measured per robot",
+            low=-180.0,
+            high=180.0,
+        ),
+    )
+
+
+def _id_ranges(ids: Iterable[int]) -> str:
+    """``1..24`` or ``1..8, 10, 12..15``."""
+    ordered = sorted(set(ids))
+    runs: list[list[int]] = []
+    for servo_id in ordered:
+        if runs and servo_id == runs[-1][-1] + 1:
+            runs[-1].append(servo_id)
+        else:
+            runs.append([servo_id])
+    return ", ".join(f"{r[0]}..{r[-1]}" if len(r) > 2 else ", ".join(map(str, r)) for r in runs)
+
+
+@dataclass(frozen=True)
+class RobotConfig(Section):
+    """The robot: its segments, their servos, how each servo follows its segment's angle."""
+
+    segments: int = field(
+        default=6,
+        metadata=spec(
+            "number of segments (peristalsis needs three; 31 x 4 servos use IDs up to 124)",
+            low=3,
+            high=31,
+        ),
+    )
+    servo_ids: tuple[tuple[int, ...], ...] | None = field(
+        default=None,
+        metadata=spec(
+            "per segment (tail first) its 4 servo IDs: near A, near C, far A, far C; "
+            "null: segment k uses 4k+1..4k+4"
+        ),
+    )
+    signs: tuple[int, int, int, int] = field(
+        default=DEFAULT_SIGNS,
+        metadata=spec(
+            "default sign per position in a segment (near A, near C, far A, far C): A joints "
+            "turn +theta/2, C joints -theta/2, mirrored on the far side"
+        ),
+    )
+    calibration: dict[int, ServoCalibration] = field(
+        default_factory=dict,
+        metadata=spec("per servo ID: sign (overrides the position's) and offset_deg"),
+    )
+    geometry: Geometry = field(
+        default_factory=Geometry, metadata=spec("link geometry of a segment (see wormcore.params)")
+    )
+
+    def _check(self) -> None:
+        if len(self.signs) != SERVOS_PER_SEGMENT:
+            raise KeyPathError(
+                ("signs",), f"expected a list of 4 signs (+1 or -1), got {show(self.signs)}"
+            )
+        for position, sign in enumerate(self.signs):
+            if isinstance(sign, bool) or sign not in (1, -1):
+                raise KeyPathError(("signs", position), f"expected +1 or -1, got {show(sign)}")
+        if self.servo_ids is not None:
+            self._check_ids(self.servo_ids)
+        elif SERVOS_PER_SEGMENT * self.segments > proto.MAX_SERVO_ID:
+            raise KeyPathError(
+                ("segments",),
+                f"{self.segments} segments need servo IDs up to "
+                f"{SERVOS_PER_SEGMENT * self.segments} with the default numbering, but the "
+                f"largest servo ID is {proto.MAX_SERVO_ID}",
+            )
+        configured = self._layout
+        for servo_id in self.calibration:
+            if servo_id not in configured:
+                raise KeyPathError(
+                    ("calibration", str(servo_id)),
+                    f"no servo with ID {show(servo_id)} is configured "
+                    f"(robot servo IDs: {_id_ranges(configured)})",
+                )
+
+    def _check_ids(self, ids: tuple[tuple[int, ...], ...]) -> None:
+        if len(ids) != self.segments:
+            raise KeyPathError(
+                ("servo_ids",),
+                f"expected {self.segments} lists of 4 servo IDs, one per segment tail first "
+                f"(robot.segments is {self.segments}), got {len(ids)}",
+            )
+        seen: dict[int, tuple[int, int]] = {}
+        for segment, group in enumerate(ids):
+            if len(group) != SERVOS_PER_SEGMENT:
+                raise KeyPathError(
+                    ("servo_ids", segment),
+                    f"expected the 4 servo IDs of segment {segment} "
+                    f"({', '.join(SLOT_NAMES)}), got {len(group)}: {show(group)}",
+                )
+            for position, servo_id in enumerate(group):
+                if (
+                    isinstance(servo_id, bool)
+                    or not isinstance(servo_id, int)
+                    or not proto.MIN_SERVO_ID <= servo_id <= proto.MAX_SERVO_ID
+                ):
+                    raise KeyPathError(
+                        ("servo_ids", segment, position),
+                        f"expected a servo ID in {proto.MIN_SERVO_ID}..{proto.MAX_SERVO_ID}, "
+                        f"got {show(servo_id)}",
+                    )
+                if servo_id in seen:
+                    other = dotted(("robot", "servo_ids", *seen[servo_id]))
+                    raise KeyPathError(
+                        ("servo_ids", segment, position),
+                        f"servo ID {servo_id} is already used by {other}",
+                    )
+                seen[servo_id] = (segment, position)
+
+    @cached_property
+    def _layout(self) -> dict[int, tuple[int, int]]:
+        """Servo ID -> (segment, position in the segment)."""
+        return {
+            servo_id: (segment, position)
+            for segment, group in enumerate(self.ids_by_segment())
+            for position, servo_id in enumerate(group)
+        }
+
+    def ids_by_segment(self) -> tuple[tuple[int, int, int, int], ...]:
+        """Per segment, tail first, its servo IDs: near A, near C, far A, far C."""
+        groups = default_servo_ids(self.segments) if self.servo_ids is None else self.servo_ids
+        return tuple((g[0], g[1], g[2], g[3]) for g in groups)
+
+    def all_servo_ids(self) -> tuple[int, ...]:
+        """Every servo ID, segment by segment from the tail."""
+        return tuple(servo_id for group in self.ids_by_segment() for servo_id in group)
+
+    def _where(self, servo_id: int) -> tuple[int, int]:
+        try:
+            return self._layout[servo_id]
+        except KeyError:
+            raise KeyError(
+                f"servo ID {servo_id} is not configured (robot servo IDs: "
+                f"{_id_ranges(self._layout)})"
+            ) from None
+
+    def sign_of(self, servo_id: int) -> int:
+        """+1 or -1: the servo's calibrated sign, else the default of its position."""
+        _, position = self._where(servo_id)
+        calibration = self.calibration.get(servo_id)
+        if calibration is not None and calibration.sign is not None:
+            return calibration.sign
+        return self.signs[position]
+
+    def offset_of(self, servo_id: int) -> float:
+        """The servo's calibrated offset in degrees (0.0 when it has none)."""
+        self._where(servo_id)
+        calibration = self.calibration.get(servo_id)
+        return calibration.offset_deg if calibration is not None else 0.0
+
+    def segment_of(self, servo_id: int) -> int:
+        """Index of the segment (0 = tail) the servo belongs to."""
+        return self._where(servo_id)[0]
+
+
+@dataclass(frozen=True)
+class GripConfig(Section):
+    """Sensing a grip from motor current (the paper's method): the settings of GripSensor."""
+
+    # Between a servo moving freely (~150 mA with the simulator's RS601CR model) and one pressing
+    # a few degrees into the wall (~280 mA at 4 deg of segment angle beyond contact): the widest
+    # wall the segments can reach is then still gripped. Measure it on the real robot.
+    current_threshold_ma: float = field(
+        default=250.0,
+        metadata=spec(
+            "a segment grips when the mean current of its servos passes this",
+            low=0.0,
+            low_open=True,
+        ),
+    )
+    release_current_ma: float = field(
+        default=180.0,
+        metadata=spec("hysteresis: a gripping segment stops gripping below this", low=0.0),
+    )
+    search_rate_deg_per_s: float = field(
+        default=120.0,
+        metadata=spec(
+            "how fast an expanding segment is driven outward while looking for the wall",
+            low=0.0,
+            low_open=True,
+        ),
+    )
+    confirm_cycles: int = field(
+        default=2,
+        metadata=spec("consecutive cycles over the threshold before a grip counts", low=1),
+    )
+
+    def _check(self) -> None:
+        if not self.release_current_ma < self.current_threshold_ma:
+            raise KeyPathError(
+                ("release_current_ma",),
+                f"must be below grip.current_threshold_ma ({self.current_threshold_ma:g} mA) "
+                f"for the grip's hysteresis, got {self.release_current_ma:g}",
+            )
+
+
+# ---------------------------------------------------------------------------------------------
+# The servo map and the measured state
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,7 @@ from pathlib import Path
 from typing import Any, Final, TextIO
 
 from controller.daemon.paths import client_socket_path
-from controller.daemon.server import MAX_LINE_BYTES
+from wormcore.wire import MAX_LINE_BYTES
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
 from wormcore.errors import WormdError
 

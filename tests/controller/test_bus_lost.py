@@ -35,7 +35,7 @@ from controller.daemon import main as daemon
 from controller.daemon.config import HealthConfig, config_from_mapping, load_config
 from controller.daemon.runtime import Runtime, RuntimeSettings, State
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.server import CommandError
+from wormcore.wire import CommandError
 from controller.robot.health import MISS, OK, HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
 from controller.tools.wormctl import (

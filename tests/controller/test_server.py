@@ -25,21 +25,11 @@ import structlog
 
 from controller.daemon import paths
 from controller.daemon.server import (
-    BAD_ARGS,
-    BAD_JSON,
-    BAD_REQUEST,
-    BUSY,
-    INTERNAL,
-    LINE_TOO_LONG,
-    MAX_LINE_BYTES,
-    REFUSED,
-    UNKNOWN_COMMAND,
     AlreadyRunningError,
-    CommandError,
     ControlServer,
     SocketPathError,
-    encode_line,
 )
+from wormcore.wire import MAX_LINE_BYTES, CommandError, ErrorCode, encode_line
 
 COMMANDS = ("echo", "refuse", "crash", "sleep", "status", "big", "nan", "unjsonable")
 READ_TIMEOUT_S = 5.0
@@ -49,7 +39,7 @@ async def fake_handler(cmd: str, args: dict[str, Any]) -> Any:
     if cmd == "echo":
         return {"args": args}
     if cmd == "refuse":
-        raise CommandError(REFUSED, "the robot is immobile:\nsegments 2 and 3 failed")
+        raise CommandError(ErrorCode.REFUSED, "the robot is immobile:\nsegments 2 and 3 failed")
     if cmd == "crash":
         raise RuntimeError("boom\nsecond line")
     if cmd == "sleep":
@@ -200,21 +190,21 @@ def test_absent_id_and_args_are_null_and_empty(sock_path: Path) -> None:
 @pytest.mark.parametrize(
     ("line", "code", "request_id"),
     [
-        (b"{not json\n", BAD_JSON, None),
-        (b'{"id": 1, "cmd": "echo"\n', BAD_JSON, None),
-        (b"\xff\xfe{}\n", BAD_JSON, None),
-        (b'{"id": 1, "cmd": "\xc3("}\n', BAD_JSON, None),
-        (b"[" * 5000 + b"\n", BAD_JSON, None),
-        (b'[{"cmd": "echo"}]\n', BAD_REQUEST, None),
-        (b"42\n", BAD_REQUEST, None),
-        (b'"status"\n', BAD_REQUEST, None),
-        (b"null\n", BAD_REQUEST, None),
-        (b'{"id": 3}\n', BAD_REQUEST, 3),
-        (b'{"id": 4, "cmd": 5}\n', BAD_REQUEST, 4),
-        (b'{"id": 5, "cmd": ""}\n', BAD_REQUEST, 5),
-        (b'{"id": 6, "cmd": "echo", "args": [1]}\n', BAD_REQUEST, 6),
-        (b'{"id": 7, "cmd": "echo", "args": "x"}\n', BAD_REQUEST, 7),
-        (b'{"id": 8, "cmd": "fly"}\n', UNKNOWN_COMMAND, 8),
+        (b"{not json\n", ErrorCode.BAD_JSON, None),
+        (b'{"id": 1, "cmd": "echo"\n', ErrorCode.BAD_JSON, None),
+        (b"\xff\xfe{}\n", ErrorCode.BAD_JSON, None),
+        (b'{"id": 1, "cmd": "\xc3("}\n', ErrorCode.BAD_JSON, None),
+        (b"[" * 5000 + b"\n", ErrorCode.BAD_JSON, None),
+        (b'[{"cmd": "echo"}]\n', ErrorCode.BAD_REQUEST, None),
+        (b"42\n", ErrorCode.BAD_REQUEST, None),
+        (b'"status"\n', ErrorCode.BAD_REQUEST, None),
+        (b"null\n", ErrorCode.BAD_REQUEST, None),
+        (b'{"id": 3}\n', ErrorCode.BAD_REQUEST, 3),
+        (b'{"id": 4, "cmd": 5}\n', ErrorCode.BAD_REQUEST, 4),
+        (b'{"id": 5, "cmd": ""}\n', ErrorCode.BAD_REQUEST, 5),
+        (b'{"id": 6, "cmd": "echo", "args": [1]}\n', ErrorCode.BAD_REQUEST, 6),
+        (b'{"id": 7, "cmd": "echo", "args": "x"}\n', ErrorCode.BAD_REQUEST, 7),
+        (b'{"id": 8, "cmd": "fly"}\n', ErrorCode.UNKNOWN_COMMAND, 8),
     ],
 )
 def test_bad_input_gets_an_error_and_the_connection_stays(
@@ -272,7 +262,7 @@ def test_command_error_becomes_its_code_and_one_line(sock_path: Path) -> None:
                 "id": 9,
                 "ok": False,
                 "error": {
-                    "code": REFUSED,
+                    "code": ErrorCode.REFUSED,
                     "message": "the robot is immobile: segments 2 and 3 failed",
                 },
             }
@@ -288,7 +278,7 @@ def test_a_handler_bug_is_internal_logged_and_the_server_goes_on(sock_path: Path
             with structlog.testing.capture_logs() as logs:
                 reply = await client.call({"id": 1, "cmd": "crash"})
             assert reply["ok"] is False
-            assert reply["error"]["code"] == INTERNAL
+            assert reply["error"]["code"] == ErrorCode.INTERNAL
             assert "RuntimeError: boom" in reply["error"]["message"]
             assert "second line" not in reply["error"]["message"]
             failures = [e for e in logs if e["log_level"] == "error"]
@@ -298,7 +288,7 @@ def test_a_handler_bug_is_internal_logged_and_the_server_goes_on(sock_path: Path
             assert (await client.call({"id": 2, "cmd": "status"}))["ok"] is True
             other = await Client.connect(sock_path)
             assert (await other.call({"id": 3, "cmd": "status"}))["ok"] is True
-            assert server.stats()["errors"] == {INTERNAL: 1}
+            assert server.stats()["errors"] == {ErrorCode.INTERNAL: 1}
             await client.close()
             await other.close()
 
@@ -313,7 +303,7 @@ def test_results_json_cannot_carry(sock_path: Path) -> None:
             assert reply["result"] == {"value": None, "ok": 1.5}
             reply = await client.call({"id": 2, "cmd": "unjsonable"})
             assert reply["id"] == 2
-            assert reply["error"]["code"] == INTERNAL
+            assert reply["error"]["code"] == ErrorCode.INTERNAL
             assert (await client.call({"id": 3, "cmd": "status"}))["ok"] is True
             await client.close()
 
@@ -369,7 +359,7 @@ def test_more_than_max_clients_are_told_busy(sock_path: Path) -> None:
             third = await Client.connect(sock_path, read_hello=False)
             reply = await third.recv()
             assert reply["ok"] is False
-            assert reply["error"]["code"] == BUSY
+            assert reply["error"]["code"] == ErrorCode.BUSY
             assert await third.at_eof()
             assert (await first.call({"id": 1, "cmd": "status"}))["ok"] is True
             await second.close()
@@ -414,7 +404,7 @@ def test_an_oversized_line_closes_only_that_connection(sock_path: Path, newline:
             client.writer.write(data + (b'"}\n' if newline else b""))
             reply = await client.recv()
             assert reply["ok"] is False
-            assert reply["error"]["code"] == LINE_TOO_LONG
+            assert reply["error"]["code"] == ErrorCode.LINE_TOO_LONG
             assert await client.at_eof()
             assert (await other.call({"id": 1, "cmd": "status"}))["ok"] is True
             assert server.stats()["oversized_lines"] == 1
@@ -581,7 +571,7 @@ def test_watch_with_bad_args(sock_path: Path, args: dict[str, Any]) -> None:
         async with serving(sock_path) as server:
             client = await Client.connect(sock_path)
             reply = await client.call({"id": 1, "cmd": "watch", "args": args})
-            assert reply["error"]["code"] == BAD_ARGS
+            assert reply["error"]["code"] == ErrorCode.BAD_ARGS
             assert server.stats()["watchers"] == 0
             await client.close()
 

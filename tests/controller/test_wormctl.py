@@ -22,8 +22,9 @@ import pytest
 import structlog
 
 from controller.daemon import paths
-from controller.daemon.server import BAD_ARGS, REFUSED, CommandError, ControlServer
+from controller.daemon.server import ControlServer
 from controller.tools import wormctl
+from wormcore.wire import CommandError, ErrorCode
 
 COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault")
 
@@ -80,9 +81,11 @@ class FakeDaemon:
         if cmd == "status":
             return self.status
         if cmd == "walk" and args.get("gait") == "moonwalk":
-            raise CommandError(REFUSED, "no gait 'moonwalk'; known: two_motion, retrograde")
+            raise CommandError(
+                ErrorCode.REFUSED, "no gait 'moonwalk'; known: two_motion, retrograde"
+            )
         if cmd == "fault" and "servo" in args and args["servo"] > 24:
-            raise CommandError(BAD_ARGS, f"no servo {args['servo']}")
+            raise CommandError(ErrorCode.BAD_ARGS, f"no servo {args['servo']}")
         if cmd == "gaits":
             return [{"name": "two_motion", "speed_mm_per_step": 21.0}, {"name": "retrograde"}]
         return {"accepted": cmd}
@@ -218,7 +221,7 @@ def test_json_prints_the_whole_reply_as_one_line(
     assert captured.out.count("\n") == 1
     reply = json.loads(captured.out)
     assert reply["ok"] is False
-    assert reply["error"]["code"] == REFUSED
+    assert reply["error"]["code"] == ErrorCode.REFUSED
     assert "moonwalk" in one_error_line(captured.err)
 
 
