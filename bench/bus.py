@@ -11,7 +11,12 @@ meanwhile (its clock advanced by the cycle's wire time each cycle), so the physi
 servos); ``sim_cpu_s_per_cycle`` is the part spent inside the simulator, and
 ``bus_cpu_s_per_cycle`` the rest (what the robot's computer pays with a real line).
 ``wire_s_per_cycle`` is computed from the bytes: (8 + 26) x 24 + 80 bytes x 10 bits / 115200 plus
-24 return delays. ``ratio`` = cpu / wire (target: at most 0.05). Prints one JSON object.
+24 return delays. ``ratio`` = cpu / wire (target: at most 0.05).
+
+The same cycle is then run at 460800 baud, the servos' fastest rate, where the wire time is about
+a quarter: ``wire_s_per_cycle_460800``, ``ratio_460800`` and ``bus_ratio_460800`` (the bus's CPU
+against that wire time; target: at most 0.05) come from that run; every other figure is the
+115200 run's. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from controller.bus.bus import Bus, BusConfig, ReadPlan
-from controller.bus.transport import SerialTransport
+from controller.bus.transport import SerialOptions, SerialTransport
 from sim.clock import ManualClock
 from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
@@ -37,6 +42,9 @@ from wormcore.layout import DEFAULT_CALIBRATION
 
 SEGMENTS = 6
 SERVO_IDS = tuple(range(1, 4 * SEGMENTS + 1))
+BASE_BAUD = 115200
+#: The servos' fastest line rate (baud rate code 0x0A).
+FAST_BAUD = 460800
 
 
 def cycle_plan() -> ReadPlan:
@@ -65,12 +73,12 @@ def goals_for(angles_deg: tuple[float, ...]) -> dict[int, float]:
     }
 
 
-async def measure(cycles: int) -> dict[str, float | int]:
+async def measure(cycles: int, baud: int = BASE_BAUD) -> dict[str, float | int]:
     clock = ManualClock()
-    robot = TimedRobot(clock=clock)
+    robot = TimedRobot(clock=clock, baud=baud)
     register_robot("bench-bus", robot)
-    config = BusConfig(baud=115200)
-    bus = Bus(SerialTransport.open("sim://bench-bus"), config)
+    config = BusConfig(baud=baud)
+    bus = Bus(SerialTransport.open("sim://bench-bus", SerialOptions(baud=baud)), config)
     ids = SERVO_IDS
     plan = cycle_plan()
     wire_s = plan.wire_time_s(config)
@@ -140,11 +148,31 @@ def summarise(
     }
 
 
+def with_fast_line(
+    base: dict[str, float | int], fast: dict[str, float | int]
+) -> dict[str, float | int]:
+    """The 115200 run's figures, and beside them the 460800 run's wire time and ratios."""
+    if base["baud"] != BASE_BAUD or fast["baud"] != FAST_BAUD:
+        raise ValueError(f"expected runs at {BASE_BAUD} and {FAST_BAUD} baud")
+    if not fast["wire_s_per_cycle"] < base["wire_s_per_cycle"]:
+        raise ValueError("the faster line must take less wire time per cycle")
+    return base | {
+        "wire_s_per_cycle_460800": fast["wire_s_per_cycle"],
+        "ratio_460800": fast["ratio"],
+        "bus_ratio_460800": fast["bus_ratio"],
+    }
+
+
+async def measure_both(cycles: int) -> dict[str, float | int]:
+    base = await measure(cycles, BASE_BAUD)
+    return with_fast_line(base, await measure(cycles, FAST_BAUD))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=2000)
     args = parser.parse_args()
-    print(json.dumps(asyncio.run(measure(args.cycles))))
+    print(json.dumps(asyncio.run(measure_both(args.cycles))))
 
 
 if __name__ == "__main__":

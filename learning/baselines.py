@@ -9,8 +9,7 @@
 With failed segments the gaits are laid onto the working ones in order (rearmost working segment
 first); the failed ones stay limp at their rest angle, as everywhere in the MDP. Both are scored
 by the evaluator every gait goes through, ``GaitMDP.cycle_speed``: steady-state mm per step and
-mm per second of repeating the cycle. For six healthy segments that is 39.4 mm/step for the
-two-motion gait and 13.3 mm/step for the regressive wave.
+mm per second of repeating the cycle (EXPERIMENTS.md, "Reference figures", has their speeds).
 """
 
 from __future__ import annotations

@@ -1,24 +1,24 @@
 """One entry point for every learner, and the speed of a learned gait.
 
-``train(mdp, config, progress)`` runs the learner that ``config.algorithm`` names:
+``train(mdp, config, progress)`` runs the learner that ``config.algorithm`` names (one of
+``learning.runs.ALGORITHMS``):
 
 * ``"actor-critic"`` and ``"actor-critic-factored"``: ``learning.actor_critic``, with the settings
   it derives from the config;
-* ``"q-learning"``: ``learning.qlearning.train_q`` (imported when first asked for, so the
-  Actor-Critic works in an installation without it).
+* ``"q-learning"``: ``learning.qlearning.train_q``.
 
-Every learner returns a ``learning.runs.TrainResult``. ``evaluate(mdp, cycle)`` gives a
-gait's speed in both units the project uses.
+Every learner returns a ``learning.runs.TrainResult``. ``evaluate(mdp, cycle)`` gives a gait's
+speed in both units the project uses (mm per step and mm per second).
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from learning.actor_critic import FORMS, train_actor_critic
 from learning.mdp import GaitMDP
+from learning.qlearning import train_q
 from learning.runs import ALGORITHMS, Progress, TrainConfig, TrainResult
 
 
@@ -39,9 +39,7 @@ def train(
     if config.algorithm in FORMS:
         return train_actor_critic(mdp, config, progress, initial=initial)
     if config.algorithm == "q-learning":
-        module = importlib.import_module("learning.qlearning")
-        result: TrainResult = module.train_q(mdp, config, progress)
-        return result
+        return train_q(mdp, config, progress)
     raise ValueError(  # TrainConfig validates the name; this guards a newer ALGORITHMS tuple
         f"no learner for algorithm {config.algorithm!r} (known: {', '.join(ALGORITHMS)})"
     )

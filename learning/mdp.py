@@ -3,8 +3,9 @@
 State and action are the same kind of thing: the angle levels of the k working segments (the
 paper's {0, 20, 40, 60, 80, 100} deg), so there are L^k of each (L = 6 levels). Taking action a in
 state s commands the segments to the levels a; the next state is a. The transition is
-deterministic on a uniform course, and its outcome comes from the kinematic model in ``sim``:
-the tail's displacement (mm, positive toward the target) and the time the servos need (s).
+deterministic on a uniform course, and its outcome comes from the kinematic model
+(``wormcore.batch``): the tail's displacement (mm, positive toward the target) and the time the
+servos need (s).
 
 Failed segments are passive bodies: limp at their resting angle, never pressing, with their
 length and their rolling drag. They are not part of the state.

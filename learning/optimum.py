@@ -1,39 +1,20 @@
 """The exact best cyclic gait: the maximum-mean cycle of the transition graph.
 
-The course is uniform and every transition deterministic, so a gait that repeats is a cycle in the
-complete directed graph whose nodes are the states and whose edge s -> a carries the transition's
-displacement. The best speed any policy can sustain in mm per step is the largest mean edge
-weight of a cycle. Two exact algorithms find it:
+The course is uniform and every transition deterministic, so a gait that repeats is a cycle in
+the complete directed graph whose nodes are the states and whose edge s -> a carries the
+transition's displacement. The best speed any policy can sustain in mm per step is the largest
+mean edge weight of a cycle. Two exact algorithms find it:
 
-* **Howard's policy iteration** (the default; Cochet-Terrasson, Cohen, Gaubert, McGettrick and
-  Quadrat, "Numerical computation of spectral elements in max-plus algebra", 1998). A policy picks
-  one successor per node; its graph is a set of cycles with trees hanging on them. Value
-  determination gives each node the mean ``eta`` of the cycle its walk ends in and a bias ``x``
-  with ``x(v) = w(v, pi(v)) - eta(v) + x(pi(v))``. Improvement first moves nodes toward a
-  successor of larger ``eta``; when none is larger, toward the successor maximising
-  ``w(v, u) + x(u)`` among those of equal ``eta``. When nothing improves, every edge satisfies
-  ``eta(u) <= eta(v)`` and ``w(v, u) - eta(v) + x(u) <= x(v)``: summed around any cycle these
-  say its mean is at most the ``eta`` of its nodes, a certificate of optimality. Each iteration
-  is a few dense numpy passes over the V x V matrix, and few iterations are needed in practice
-  (a few dozen here); the improvement tests use a tolerance far above rounding error but far
-  below any gait's difference, so the result is exact to that tolerance. Should it ever fail to
-  converge within its iteration bound, Karp's algorithm is used instead.
-* **Karp's algorithm** (``method="karp"``), O(V E): with D_k(v) the heaviest walk of exactly k
-  edges ending at v (D_0 = 0 everywhere),
+* Howard's policy iteration (the default), with a certificate of optimality when it stops; should
+  it not converge within its iteration bound, Karp's algorithm is used instead;
+* Karp's algorithm (``method="karp"``), O(V E), much slower.
 
-      lambda* = max_v min_{0 <= k < V} (D_V(v) - D_k(v)) / (V - k).
+In mm per second the objective is a ratio (displacement over duration along the cycle),
+maximised by Dinkelbach's iteration over max-mean cycles of displacement - rho x duration;
+self-loops (standing still) are excluded there, as they take no time.
 
-  The walk behind D_V(v*) contains a cycle of mean lambda*, recovered from the arg-max pointers.
-  It needs V dense passes: ~10 s for k = 4 working segments (1296 states), against well under a
-  second for Howard.
-
-In mm per second the objective is a ratio (displacement over duration along the cycle); it is
-maximised by Dinkelbach's iteration: with rho the best ratio so far, find the max-mean cycle of
-displacement - rho x duration; if its mean is positive its ratio is larger: repeat. Self-loops
-(standing still) are excluded there, as they take no time. With Howard each round starts from the
-previous round's policy, so the later rounds take an iteration or two.
-
-Dense tables keep this to k <= 4 working segments (1296 states).
+Dense tables keep this to k <= 4 working segments (1296 states). docs/learning.md describes both
+algorithms.
 """
 
 from __future__ import annotations

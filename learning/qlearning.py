@@ -1,38 +1,29 @@
 """Tabular Q-learning with Boltzmann selection: the paper's baseline, and its memory wall.
 
-The paper derived the three-segment gait with Q-learning (alpha = 0.7, gamma = 0.4, Boltzmann
-selection, 3000 trials of 40 steps) and found that for six segments the Q-table no longer fits in
-memory. Here the table is ``n_states x n_actions`` float64 (6^k x 6^k for k working segments):
-for six segments 2,176,782,336 entries, 17.4 GB. ``train_q`` computes the bytes before it
-allocates anything and raises ``MemoryBudgetError`` when they exceed the budget (1 GiB unless
-told otherwise).
+``train_q(mdp, config, progress)`` returns a ``learning.runs.TrainResult``. The table is
+``n_states x n_actions`` float64 (6^k x 6^k for k working segments: for six segments
+2,176,782,336 entries). ``check_memory_budget`` computes the bytes before anything is allocated
+and raises ``MemoryBudgetError``, naming the bytes needed, when they exceed the budget
+(``DEFAULT_MEMORY_BUDGET_BYTES``, 1 GiB, unless told otherwise). The paper's settings are
+``PAPER_ALPHA`` and ``PAPER_GAMMA``.
 
 One step from state s (an episode starts in the all-contracted state 0):
 
-* choose action a with probability proportional to ``exp(Q(s, a) / T)`` (``config.temperature``),
-  drawn by the Gumbel-max trick (``argmax_a Q(s, a) + T g_a`` with standard Gumbel noise g is
-  exactly Boltzmann-distributed), which costs one arg-max per step;
+* choose action a with probability proportional to ``exp(Q(s, a) / T)`` (``config.temperature``);
 * the next state is a, the reward ``r = displacement_mm / config.reward_scale_mm`` (objective
-  ``mm_per_step``: the progress toward the target), or for ``mm_per_s`` the same parametric form
-  as the Actor-Critic's (``learning.actor_critic``), ``(displacement_mm - rho duration_s) /
-  reward_scale_mm``, with rho the best mm/s of any greedy cycle read off the table so far (every
-  ``RHO_EVERY_TRIALS`` trials; 0 at first). A gait earns on average more than 0 exactly when it
-  is faster than rho (Dinkelbach's lemma), so the learner keeps climbing while rho rises;
+  ``mm_per_step``), or for ``mm_per_s`` the Actor-Critic's parametric form
+  ``(displacement_mm - rho duration_s) / reward_scale_mm``, with rho the best mm/s of any greedy
+  cycle read off the table so far (every ``RHO_EVERY_TRIALS`` trials; 0 at first);
 * TD error ``delta = r + gamma max_a' Q(a, a') - Q(s, a)``, except that an action equal to the
   current state (it repeats the previous action: the robot stands still) gets ``delta = -1``, the
   paper's penalty; then ``Q(s, a) += alpha delta``. The last step of an episode bootstraps too:
   the episode length is a time limit, not an end of the task.
 
 The summed reward of each trial (Figure 7) is the sum of r (with the rho of that trial), without
-the penalty. With
-``config.parallel_episodes`` = B > 1, B episodes run in lockstep: each step draws the B actions
-from the same table, then writes the B updates (where two episodes update the same pair, the
-later episode's update is kept). Every run is reproducible bit for bit from ``config.seed``.
-
-Speed: for k <= 4 the displacement and duration tables are computed once (``mdp.tables()``) and
-turned into a reward table; the per-step work is one arg-max over a row plus scalar arithmetic,
-with the row maxima kept up to date incrementally. 3 segments x 3000 trials x 40 steps takes
-well under a second. Larger k asks ``mdp.outcomes`` for each step's transitions (cached there).
+the penalty. With ``config.parallel_episodes`` = B > 1, B episodes run in lockstep: each step
+draws the B actions from the same table, then writes the B updates (where two episodes update
+the same pair, the later episode's update is kept). Every run is reproducible bit for bit from
+``config.seed``. docs/learning.md says how the steps are made cheap.
 """
 
 from __future__ import annotations

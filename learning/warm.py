@@ -1,26 +1,22 @@
 """Warm starts: the factored Actor-Critic's tables for a new working set, from what is known.
 
-When a segment fails the daemon relearns over the segments left. It need not start from nothing:
+When a segment fails the daemon relearns over the segments left, starting from what it knows:
 
 * ``project_policy``: a policy learned for a larger working set (the one the robot walked with
   before this failure) is projected onto the smaller one. A state of the new set stands for the
   old states that agree with it on the segments that still work, one per level of the newly
   failed segments; its actor means (for the segments that still work) and its critic value are
   taken from the one of them the old critic valued most (ties: the failed segments at their rest
-  level). The old learner knows its policy only where it went, along its gait, and there the
-  segments that have now failed were moving: the state with them at rest, physically the nearest
-  (they rest limp in the new model), is mostly one it never learned in (on the three-fail
-  scenario's last failure its policy stood still or crawled at 0.3 of the optimum in two seeds
-  of three, where the most valued one walks the optimum in all three, ``bench/relearn.py``).
+  level).
 * ``gait_policy``: a gait without tables (a reference gait, or one kept because it beat the
   learner) becomes a policy: every state heads for the successor of the gait state nearest to
-  it (fewest level changes, ties to the earlier gait step), so from anywhere the greedy walk
-  joins the gait's cycle. Critic values start at zero.
+  it (fewest level changes, ties to the earlier gait step, ``nearest_gait_steps``), so from
+  anywhere the greedy walk joins the gait's cycle. Critic values start at zero.
 
 Either way the learner then starts with a narrow deviation (``WARM_SIGMA_INIT`` levels instead of
-half the axis): it searches around the known gait instead of re-exploring the whole space, which
-is what makes a warm relearning both faster (fewer distinct transitions to compute) and at least
-as good as the gait it started from (``learn_in_worker`` keeps the best of the candidates).
+half the axis), so it searches around the known gait instead of re-exploring the whole space.
+Choosing among the candidates (and keeping the best) is the daemon's, ``controller.daemon.learn``.
+docs/learning.md says why the projection takes the most valued state.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``wormsim``: the simulated robot as a separate process behind a pseudo-terminal.
 
-    wormsim scenario FILE... [--out DIR]         (the simulated-fault harness: sim.scenario)
+    wormsim scenario FILE... [--out DIR] [--keep] [--state-dir DIR]   (the harness: sim.scenario)
     wormsim --pty [--segments N] [--faults FILE] [--wire-time] [--baud B] [--seed S] [--echo]
                   [--lockstep PERIOD_S] [--wall-width-mm W] [--friction MU]
                   [--narrowing X0:X1:W ...] [--report FILE] [--control PATH]
@@ -39,7 +39,7 @@ from types import FrameType
 from typing import TextIO
 
 from sim.clock import MonotonicClock
-from sim.control import ControlServer
+from sim.control import SimControlServer
 from sim.faults import check_targets, load_scenario
 from sim.robot import SimRobot
 from sim.scenario import main as scenario_main
@@ -56,6 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG,
         description="Run the simulated peristaltic robot as a fake RS485 servo bus.",
     )
+    parser.add_version()
     parser.add_argument(
         "--pty",
         action="store_true",
@@ -177,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.control is not None:
             try:
-                control = ControlServer(robot, args.control)
+                control = SimControlServer(robot, args.control)
             except ConfigError as exc:
                 return _error(str(exc))
         return serve_pty(robot, report, control)
@@ -246,7 +247,7 @@ class _PtyServer:
 
 
 def serve_pty(
-    robot: SimRobot, report: TextIO | None = None, control: ControlServer | None = None
+    robot: SimRobot, report: TextIO | None = None, control: SimControlServer | None = None
 ) -> int:
     """Open a pseudo-terminal, print its path, answer on it until SIGTERM/SIGINT; exit 0.
 

@@ -32,8 +32,9 @@ gets ``{"id": ..., "ok": false, "error": {"code": "...", "message": "..."}}`` (c
 than the limit gets that error and the connection is closed. Nothing a client sends stops the
 simulator.
 
-:class:`ControlServer` is the simulator's end (non-blocking, driven by ``wormsim``'s select
-loop); :class:`SimControlClient` the daemon's (asyncio, one request at a time, with a timeout),
+:class:`SimControlServer` is the simulator's end (non-blocking, driven by ``wormsim``'s
+select loop); :class:`SimControlClient` the daemon's (asyncio, one request at a time, with a
+timeout; the daemon holds it in ``sim.backend.RemoteFaultInjector``),
 raising :class:`SimControlError` when the simulator cannot be reached and
 :class:`SimControlRefusedError` when it answers ``ok: false``.
 """
@@ -164,7 +165,7 @@ class _Connection:
         self.buffer = bytearray()
 
 
-class ControlServer:
+class SimControlServer:
     """The control socket at ``path``, serving ``robot``; poll ``fds`` and call ``on_readable``.
 
     A stale socket file at ``path`` (no simulator behind it) is replaced; anything else there,

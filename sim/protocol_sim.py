@@ -1,9 +1,10 @@
 """The simulator as an in-process serial port: a pyserial URL handler for ``sim://NAME?...``.
 
-With ``"sim"`` in :data:`serial.protocol_handler_packages`, ``serial.serial_for_url(url)``
-imports this module and uses its :class:`Serial`::
+With ``"sim"`` in :data:`serial.protocol_handler_packages` (:func:`install`, which importing
+this module does), ``serial.serial_for_url(url)`` imports this module and uses its
+:class:`Serial`::
 
-    serial.protocol_handler_packages.append("sim")
+    protocol_sim.install()
     port = serial.serial_for_url("sim://bench?segments=6&wire_time=1", timeout=0.05)
 
 URL options (all optional; an unknown one is a :class:`serial.SerialException`):
@@ -44,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
 from sim.clock import MonotonicClock
@@ -57,6 +59,18 @@ OPTIONS: tuple[str, ...] = ("segments", "seed", "wire_time", "baud", "echo", "fa
 DEFAULT_NAME = "default"
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
+
+
+def install() -> None:
+    """Make pyserial open ``sim://`` URLs with this module (idempotent).
+
+    pyserial looks a URL's scheme up as a module of each package named in
+    :data:`serial.protocol_handler_packages`: with ``"sim"`` there, ``sim://`` is
+    ``sim.protocol_sim``. Importing this module installs it, so whoever registers a robot here
+    can open it with ``serial.serial_for_url`` (or anything built on it).
+    """
+    if "sim" not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append("sim")
 
 
 @dataclass(frozen=True)
@@ -446,3 +460,6 @@ class Serial(SerialBase):
                     return
             except BlockingIOError:
                 return
+
+
+install()

@@ -1,22 +1,14 @@
 """The simulated-fault harness: the real daemon against the simulator, scenario by scenario.
 
-    wormsim scenario FILE... [--out DIR] [--keep]
+    wormsim scenario FILE... [--out DIR] [--keep] [--state-dir DIR]
 
-Each scenario (YAML, ``scenarios/`` has the shipped ones) runs ``wormsim --pty --lockstep`` and
-``wormd`` as two processes over the pseudo-terminal, with ``loop.clock: lockstep``: the simulator's
-clock advances one control period at each goal packet, and the daemon's time is its cycle count
-times that period, so both agree on the time and a run gives the same cycles on any machine
-(wall time enters only through the learning worker, reported apart; the daemon's clock stands
-after its first cycle until ``walk``, so the walk begins on the same cycle). The harness drives the
-daemon through its socket (``walk``), polls ``status``, and writes one JSON result per scenario
-(``--out``, default the current directory): detection latency in cycles and seconds, the segment
-named, the time from detection to walking again, the true speed before and after (from the
-simulator's position report), each relearning run's gait as the daemon kept it (``kept``:
-``learned``, ``reference``, ``stored``, ``refined``) with the learner's own gait's model speed
-apart from the kept one's, both against the better reference gait and, where it is computable
-(k <= 4), the exact optimum (``relearnings``), false positives, and whether the expectations
-held. On the shared clock a relearning run takes a fixed time (``LOCKSTEP_LEARN_S`` of
-``controller.daemon.runtime``); its wall time is reported apart (``learn_wall_s``).
+Each scenario (YAML; ``scenarios/`` has the shipped ones) runs ``wormsim --pty --lockstep`` and
+``wormd`` (``loop.clock: lockstep``) as two processes over a pseudo-terminal, on a clock they
+share (one control period per goal packet), so a run gives the same cycles on any machine. The
+harness drives the daemon through its socket (``fault`` for step faults, then ``walk``), polls
+``status``, and writes one JSON result per scenario into ``--out`` (default the current
+directory). It prints one verdict line per scenario; exit status 0 when every scenario held its
+expectations, 1 when one did not, 2 for a bad argument or scenario file.
 
 A scenario::
 
@@ -40,40 +32,19 @@ A scenario::
       false_positives_max: 0
       speed_mm_per_s_min: 50      # over the whole run (a harmless fault)
 
-A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``: N
-counted from the walk's start as ``status`` ``gait.step`` counts, 0 the first step), at most one of
-the three (none: from the start), and lasts ``duration_s`` seconds of the shared clock from its
-onset, or to the end without it. A run lasts ``duration_s``, and longer if need be: until every
-fault has come to pass and been walked with for a while, and after the last resume long enough to
-measure the speed after (``SETTLE_S`` + ``AFTER_S``). On the shared clock a relearning run takes a
-fixed time whatever the machine's pace, so a fault after one lands at the same step by time or by
-step. Time faults go to the simulator in its fault file
-(``--faults``); it starts and clears them itself on its clock. Step faults: the simulator cannot
-see gait steps, and the harness injecting when its ``status`` polls show the step would land a step
-or two late, by how fast the machine is. So the simulator serves a control socket (``--control``,
-:mod:`sim.control`), the daemon is told of it (``sim.control_socket``), and the harness gives the
-daemon the step faults with ``fault`` (``at_step``) before ``walk``: the daemon forwards each one
-in the cycle in which that step begins and waits for the simulator's acknowledgement before its
-next goal packet, which is what moves the lockstep clock, so the fault starts at exactly the cycle
-that step began, on any machine (``status`` ``step_faults`` records that cycle; it equals an entry
-of ``step_end_cycles``, the end of the step before).
+A fault starts at a time (``at_s``, or ``at_cycle`` x the period) or at a gait step (``at_step``,
+counted as ``status`` ``gait.step`` counts, 0 the first step), at most one of the three (none:
+from the start), and lasts ``duration_s`` of the shared clock, or to the end. A run lasts
+``duration_s``, and longer if need be, until every fault has come to pass and the speed after
+the last resume can be measured (``SETTLE_S`` + ``AFTER_S``).
 
-The result's ``faults`` lists every fault with its resolved onset (``onset_cycle``, ``onset_s``,
-``until_s``; a step fault whose step never came has none, and that fails the run), for a step fault
-also the daemon's ``state`` of it and ``sim_at_s``, the simulator's clock when it went in (a whole
-number of periods: the goal packets so far, one per cycle, so the onset cycle itself; other long
-writes, torque on or off, do not move that clock). Detection latencies count from the onset of the
-fault on the segment named (``latency_steps``: the steps that ended after it, up to the verdict);
-a verdict before that onset (``early``) is a false positive, and a latency expectation
-(``detect_cycles_max``, ``detect_steps_max``) fails for an expected segment no verdict named and
-for a verdict whose latency is unknown.
-Some faults cannot be seen from their onset: an overheating servo fails when it cuts out at its
-temperature limit, and a stuck servo that is not asked to move holds still like a healthy one. For
-those two, ``shown_cycle`` is the first cycle from the onset in which the simulator's report shows
-the fault on the line (``"cut_out"``; ``"stuck_away"``, a stuck servo commanded away from where it
-sticks) and ``latency_from_shown_cycles`` counts from it; the ``detect_cycles_max`` expectation
-uses it where it is known. The segments a fault took effect on are the ones a detection may name
-without being a false positive."""
+A result holds the detection latencies (cycles, seconds, steps) and the segments named, false
+positives, the time from detection to walking again, the true speeds before and after, each
+relearning run's kept gait against the references and (k <= 4) the optimum (``relearnings``),
+every fault's resolved onset (``faults``), and whether each expectation held.
+docs/harness.md describes the shared clock, how step faults reach the simulator, and how each
+latency is counted.
+"""
 
 from __future__ import annotations
 

@@ -2,10 +2,10 @@
 
 A :class:`SimServo` answers :class:`~wormcore.protocol.CommandPacket` s exactly as
 ``PROTOCOL.md`` describes (requests decoded by the project's codec, replies framed exactly as its
-``ReplyPacket.encode``, which the tests check byte for byte) and carries the physical
-state the replies report: a setpoint that slews toward the goal at the speed limit, the present
-position the mechanism allows (set by :class:`sim.robot.SimRobot`, or equal to the setpoint for a
-free servo), the load torque of the position error, current, temperature and supply voltage.
+``ReplyPacket.encode``, which the tests check byte for byte) and carries the physical state the
+replies report: a setpoint that slews toward the goal at the speed limit, the present position
+the mechanism allows (set by :class:`sim.robot.SimRobot`, or equal to the setpoint for a free
+servo), the load torque of the position error, current, temperature and supply voltage.
 
 Positions here are register degrees of a servo with ``reverse = 0`` ("mechanical" degrees); the
 reverse flag only flips the sign between the registers and the mechanism.

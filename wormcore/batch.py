@@ -1,40 +1,18 @@
 """The kinematic model vectorised with numpy over a batch of transitions (the learning model).
 
-``transition_batch(from, to, params)`` returns, for each row, the tail displacement and the
-duration of the transition from the free angles ``from`` to ``to``: the same numbers as
-``wormcore.kinematics.Body(params, angles_deg=from).transition(to)`` (tested to 1e-9 mm), computed
-for
-many rows at once. The physics is documented in ``wormcore.kinematics``; this module reorganises the
-same computation for speed.
+``transition_batch(from, to, params)`` returns, for each row, the tail displacement (mm) and the
+duration (s) of the transition from the free angles ``from`` to ``to`` (degrees, tail first):
+the same numbers as ``wormcore.kinematics.Body(params, angles_deg=from).transition(to)`` (tested
+to 1e-9 mm), computed for many rows at once. The physics is documented in
+``wormcore.kinematics``; this module reorganises the same computation for speed, reusing its
+reference formulas (``pressing_force_n``, ``weighted_median_columns``, ``contact_angle_deg``).
 
 Limitation: the course is taken as uniform, of width ``params.course.wall_width_mm``;
-``params.course.narrowings`` are ignored (and so is the robot's position, which on a uniform course
-does not matter). Use ``Body`` for a course that changes along x.
+``params.course.narrowings`` are ignored (and so is the robot's position, which on a uniform
+course does not matter). Use ``Body`` for a course that changes along x.
 
-How the work is organised (pure numpy):
-
-* Rows are grouped by their number of sub-steps K, so that a group shares one time grid, and each
-  group is cut into chunks that fit the CPU cache. Every array op of a chunk writes into reusable
-  buffers (``Scratch``): large fresh temporaries cost page faults that dominate small ops.
-* Within a chunk the whole time axis is vectorised: arrays are (segments, K+1, rows), the
-  middle axis the sub-step boundaries k = 0..K.
-* Segment lengths without a cosine per element (numpy's float64 cos is ~10-20 ns an element here).
-  At boundary k the free angle of segment i is ``a_i + s_i q`` with ``q = min(|d_i|, p_k)``,
-  ``p_k = D k / K``, ``s_i = sign(d_i)``. With half angles in radians, ``cos(q) = max(cos|d_i|,
-  cos p_k)`` and ``sin(q) = min(sin|d_i|, sin p_k)`` (both monotone on [0, 55 deg]), so
-  ``2L cos((a_i + s_i q)/2) = 2L cos(a_i/2) cos(q/2) - s_i 2L sin(a_i/2) sin(q/2)`` needs trig
-  only per segment and per sub-step, not per element (and only once per chunk when all its rows
-  have the same largest change, as with the paper's levels). The wall clips the actual angle at
-  the contact angle, i.e. the length at ``segment_length_mm(contact)`` from below: one
-  ``maximum``. The result equals ``segment_length_mm`` of the actual angle to rounding (~1e-13).
-* Body-frame displacements per sub-step follow from the length changes (``db_i = sum_{j<i} dlen_j
-  + dlen_i / 2``), friction weights from the end-of-sub-step free angles, with the force per unit
-  torque from ``pressing_force_n``, the one implementation of that formula.
-* The per-sub-step weighted median over the segments is ``weighted_median_columns``, the
-  vectorised implementation of the tie rule (``Body`` uses the scalar one; tests check that they
-  agree), on (segments, rows x K) columns.
-* Rows whose angles do not change move by exactly 0 and are skipped; with ``workers`` > 1 a large
-  batch is shared among processes.
+Rows whose angles do not change move by exactly 0; with ``workers`` > 1 a large batch is shared
+among processes. docs/learning.md says how the work is organised.
 """
 
 from __future__ import annotations

@@ -7,9 +7,21 @@ and exit status 2, never a usage dump or a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 from typing import NoReturn
 
 EXIT_USAGE = 2
+
+
+def _installed_version() -> str:
+    try:
+        return importlib.metadata.version("wormd")
+    except importlib.metadata.PackageNotFoundError:  # run from a tree that is not installed
+        return "unknown"
+
+
+#: The version of the installed wormd distribution (pyproject.toml's, once installed).
+VERSION = _installed_version()
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -17,6 +29,10 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+    def add_version(self) -> None:
+        """``--version``: print ``PROG VERSION`` and exit 0 (before any required argument)."""
+        self.add_argument("--version", action="version", version=f"{self.prog} {VERSION}")
 
 
 def _int_at_least(text: str, low: int, expected: str) -> int:

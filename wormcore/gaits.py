@@ -1,7 +1,7 @@
 """Reference gaits as cycles of segment-angle vectors, and a helper to walk them on the model.
 
-A gait is a cycle of steps; each step is the angle vector (tail first, degrees) that every segment
-is driven to, one transition per step. Two references come from the paper:
+A gait (``Gait``) is a cycle of steps; each step is the angle vector (tail first, degrees) that
+every segment is driven to, one transition per step. Two references come from the paper:
 
 * ``two_motion_gait``: the 6-segment gait the paper's Actor-Critic found. Head and tail alternate
   100/80 deg in opposition (both above the 250 mm wall's contact angle of 73.74 deg: they only
@@ -15,17 +15,13 @@ is driven to, one transition per step. Two references come from the paper:
   (m-1) mod n grip at 100 deg and all others are at 0 (long and thin): the gripping pair travels
   from head to tail, opposite to the motion, as in an earthworm. In each transition the segment
   that stays gripped anchors; the one behind it starts to grip, contracting and pulling the tail
-  forward (by 20 mm, 100 -> 80 mm of segment length), the one ahead releases, elongating and
-  pushing the head forward. The last phase grips tail and head (the pair wraps around), so in the
-  two transitions around it the tail stays put: 80 mm per 6-step cycle for n = 6. This definition
-  moves forward as it stands (checked in the tests).
-
-With the default parameters the two-motion gait advances 39.4 mm per step (278 mm/s) and the
-regressive wave 13.3 mm per step (94 mm/s): about the same distance per cycle (79 vs 80 mm), in
-two steps instead of six, as the paper found.
+  forward, the one ahead releases, elongating and pushing the head forward. The last phase grips
+  tail and head (the pair wraps around), so in the two transitions around it the tail stays put.
+  This definition moves forward as it stands (checked in the tests).
 
 "All contracted" in the paper's sense, its initial state, is all 0 deg in this model: the links
-straight, the segments long and thin, clear of the walls.
+straight, the segments long and thin, clear of the walls. The gaits' speeds on the model are in
+EXPERIMENTS.md ("Reference figures").
 """
 
 from __future__ import annotations

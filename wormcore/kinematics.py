@@ -69,12 +69,11 @@ Implementations
 The module-level functions are vectorised (numpy, any shape): the reference formulas, used by the
 batch model in ``wormcore.batch`` (``weighted_median_columns``, ``pressing_force_n``,
 ``contact_angle_deg``, ...). ``Body`` is the scalar model of one robot: the same formulas, in the
-same order, on plain Python floats, because numpy's per-call overhead on arrays of a few segments
-made an array-based sub-step cost about 0.4 ms against some 15 us on floats, and the servo
-simulator (``sim.robot``) takes sub-steps every 5 ms tick. Body takes its contact angles from
-``contact_angle_deg`` itself (one call per wall width, cached); the tests check its friction
-weights against ``friction_weights_n``, its sub-steps against a brute-force minimisation of the
-friction work, and its transitions against ``wormcore.batch`` (to 1e-9 mm).
+same order, on plain Python floats (cheap enough for the servo simulator, ``sim.robot``, which
+takes a sub-step every 5 ms tick; docs/learning.md says why it is not numpy). Body takes its
+contact angles from ``contact_angle_deg`` itself (one call per wall width, cached); the tests
+check its friction weights against ``friction_weights_n``, its sub-steps against a brute-force
+minimisation of the friction work, and its transitions against ``wormcore.batch`` (to 1e-9 mm).
 """
 
 from __future__ import annotations

@@ -6,10 +6,10 @@ that the paper does not give are marked as assumptions where they are defined. E
 its unit in its name; all dataclasses are frozen, so derive variants with
 ``dataclasses.replace``.
 
-Conventions used everywhere in ``sim``: segment 0 is the tail (its rear end at the origin of the
-body frame), segment n-1 the head; the course is a channel along +x; the controlled quantity of a
-segment is the exterior angle theta at its passive joint B in degrees (0 = links straight: long and
-thin; 100 = short and wide).
+Conventions used everywhere (the model, the simulator, learning, the controller): segment 0 is
+the tail (its rear end at the origin of the body frame), segment n-1 the head; the course is a
+channel along +x; the controlled quantity of a segment is the exterior angle theta at its passive
+joint B in degrees (0 = links straight: long and thin; 100 = short and wide).
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -563,11 +564,44 @@ def decode_reply(packet: bytes) -> ReplyPacket:
 
 
 def decode_registers(address: int, data: bytes) -> dict[str, float]:
-    """Every register wholly inside memory ``address .. address+len(data)-1``, in its unit."""
+    """Every register wholly inside memory ``address .. address+len(data)-1``, in its unit.
+
+    The same values as each register's :meth:`Register.decode`, unpacked in one go (every
+    control-loop read decodes its reply).
+    """
+    layout, scales = _register_layout(address, address + len(data))
     return {
-        reg.name: reg.decode(data[reg.address - address : reg.end - address])
-        for reg in _registers_within(address, address + len(data))
+        name: raw if scale is None else raw * scale
+        for (name, scale), raw in zip(scales, layout.unpack_from(data), strict=True)
     }
+
+
+_STRUCT_CODES: Final[Mapping[tuple[int, bool], str]] = {
+    (1, False): "B",
+    (1, True): "b",
+    (2, False): "H",
+    (2, True): "h",
+    (4, False): "I",
+    (4, True): "i",
+}
+
+
+@functools.lru_cache(maxsize=256)
+def _register_layout(
+    start: int, end: int
+) -> tuple[struct.Struct, tuple[tuple[str, float | None], ...]]:
+    """The registers within [start, end) as one little-endian struct (gaps skipped) and, per
+    register, its name and scale (None: a raw integer)."""
+    codes = ["<"]
+    at = start
+    scales: list[tuple[str, float | None]] = []
+    for reg in _registers_within(start, end):
+        if reg.address < at:
+            raise AssertionError(f"register {reg.name} overlaps the one before it")
+        codes.append("x" * (reg.address - at) + _STRUCT_CODES[reg.size, reg.signed])
+        at = reg.end
+        scales.append((reg.name, None if reg.unit is Unit.RAW else _SCALE[reg.unit]))
+    return struct.Struct("".join(codes)), tuple(scales)
 
 
 @functools.lru_cache(maxsize=256)

@@ -247,7 +247,11 @@ def _acceptable(value: object, meta: Mapping[str, Any]) -> bool:
     ):
         return False
     if "min" in meta or "max" in meta:
-        if isinstance(value, bool) or not isinstance(value, int | float) or math.isnan(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or (isinstance(value, float) and math.isnan(value))
+        ):
             return False
         if "min" in meta and not (
             value > meta["min"] if meta["exclusive_min"] else value >= meta["min"]

@@ -10,12 +10,18 @@ A backend checks its URL and options against the config before anything is opene
 (:meth:`Backend.check`, for the config's errors), opens the port (again after a loss: the same
 simulated robot), and hands out the :class:`FaultInjector` of what it simulates. A separate
 simulator (``wormsim --pty --control PATH``) is reached through :meth:`Backend.remote_injector`.
+A scheme not in :data:`BACKENDS` (``loop://``, ``socket://``) is left to pyserial, as a device
+path is.
+
+The implementations live above this module's reach (the simulator must not import the
+controller, nor the controller the simulator), so they match these Protocols by shape; what
+crosses the seam is typed here as a Protocol too (:class:`Problem`, :class:`InjectableFault`).
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -44,31 +50,42 @@ class BackendContext:
     options: Mapping[str, Any] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class Problem:
+class Problem(Protocol):
     """One thing wrong with a port and its options: the config key it is about, and why."""
 
-    key: str  # dotted key path, e.g. "bus.port" or "sim.faults"
-    message: str
+    @property
+    def key(self) -> str:
+        """The dotted key path, e.g. ``"bus.port"`` or ``"sim.faults"``."""
+
+    @property
+    def message(self) -> str:
+        """Why, for the person who wrote the config (the key path is not repeated)."""
 
 
 @runtime_checkable
 class FaultInjector(Protocol):
     """Faults of a simulated robot, as the daemon's ``fault`` command reaches them.
 
-    ``parse`` validates a ``fault`` command's arguments (kind, target, parameter, duration) and
-    returns the fault; its ``describe()`` and ``to_dict()`` go to replies and status. ``inject``
-    makes it take effect now and returns the simulator's time (s) at which it did; ``clear``
-    removes matching faults and returns how many. Arguments a user got wrong raise
-    ``ValueError`` with a message that names them; an unreachable simulator raises
-    ``wormcore.errors.WormdError``.
+    ``parse`` validates a ``fault`` command's arguments (``kind``, ``servo`` or ``segment``, the
+    kind's parameter, ``duration_s``; their types are checked already, the parameters' names are
+    :attr:`parameters`) and returns the fault. ``inject`` makes it take effect now and returns
+    the simulator's time (s) at which it did (None if the simulator does not say); ``clear``
+    removes the faults on a servo or a segment (neither: all) and returns how many. An argument
+    a user got wrong, or a fault the simulator refused, raises ``ValueError`` with a message
+    that says why; a simulator that cannot be reached raises ``wormcore.errors.WormdError``.
+    :attr:`forwards` is True when faults travel to another process (a step fault is then
+    "forwarding" until the simulator acknowledges it). ``true_position_mm`` is the robot's
+    true position when the injector can see it (the in-process simulator), else None.
     """
 
+    forwards: bool
+    parameters: tuple[str, ...]  # the kinds' parameter names: number arguments of ``fault``
+
     def parse(
-        self, args: Mapping[str, Any], n_segments: int, servo_ids: frozenset[int]
+        self, args: Mapping[str, Any], n_segments: int, servo_ids: Collection[int]
     ) -> InjectableFault: ...
 
-    async def inject(self, fault: InjectableFault) -> float: ...
+    async def inject(self, fault: InjectableFault) -> float | None: ...
 
     async def clear(self, servo: int | None, segment: int | None) -> int: ...
 
@@ -78,7 +95,14 @@ class FaultInjector(Protocol):
 
 
 class InjectableFault(Protocol):
-    """A parsed fault: what replies, logs and status say of it."""
+    """A parsed fault: where it is (a servo or a segment) and what replies, logs and status say
+    of it."""
+
+    @property
+    def servo(self) -> int | None: ...
+
+    @property
+    def segment(self) -> int | None: ...
 
     def describe(self) -> str: ...
 
@@ -89,7 +113,7 @@ class InjectableFault(Protocol):
 class Backend(Protocol):
     """Opens ports of one URL scheme."""
 
-    def check(self, url: str, context: BackendContext) -> list[Problem]: ...
+    def check(self, url: str, context: BackendContext) -> Sequence[Problem]: ...
 
     def open(self, url: str, context: BackendContext) -> serial.SerialBase: ...
 

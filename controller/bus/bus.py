@@ -29,23 +29,50 @@ from typing import Final
 
 import structlog
 
+from controller.bus import requests
+from controller.bus.exchange import (
+    NEED_MORE,
+    PLAUSIBLE_RANGES,
+    Exchange,
+    Failure,
+    Limits,
+    NeedMore,
+    ReadOutcome,
+    Reply,
+)
+from controller.bus.requests import Expect, Request
 from controller.bus.transport import Transport
 from wormcore import protocol as proto
 from wormcore.errors import BusLostError, ProtocolError, TransportError
 
+__all__ = [
+    "PLAUSIBLE_RANGES",
+    "Bus",
+    "BusConfig",
+    "CycleResult",
+    "LineCounters",
+    "ReadOutcome",
+    "ReadPlan",
+    "Request",
+    "Transaction",
+]
+
 log = structlog.get_logger(__name__)
 
-#: Values outside these ranges cannot come from a working servo: such a reply is treated as
-#: corrupted (the XOR checksum misses some double-byte errors; this catches many of them).
-PLAUSIBLE_RANGES: Final[Mapping[str, tuple[float, float]]] = {
-    "present_position": (-180.0, 180.0),
-    "present_current": (0.0, 10_000.0),
-    "present_temperature": (-40.0, 150.0),
-    "present_voltage": (0.0, 20.0),
-    "present_speed": (-2000.0, 2000.0),
-}
+#: Servo IDs of packets nobody answers: the long packet's and the broadcast.
+_NOBODY: Final = frozenset((proto.LONG_PACKET_ID, proto.BROADCAST_ID))
+
 #: Minimum interval between two warnings about the same servo and kind of failure.
 _WARN_INTERVAL_S: Final = 5.0
+#: The counters an exchange tallies besides rx_bytes (see :class:`Exchange`).
+_TROUBLE: Final = (
+    "echo_errors",
+    "junk_bytes",
+    "checksum_errors",
+    "packet_errors",
+    "short_reads",
+    "timeouts",
+)
 
 
 @dataclass(frozen=True)
@@ -77,7 +104,7 @@ class BusConfig:
         return (request_bytes + reply_bytes) * self.byte_time_s + delay
 
 
-@dataclass
+@dataclass(slots=True)
 class LineCounters:
     """What happened on the line (for the whole bus, or for one servo ID)."""
 
@@ -98,16 +125,34 @@ class LineCounters:
         return asdict(self)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Transaction:
-    """The outcome of one request: a reply, an ACK, nothing expected, or why it failed."""
+    """The outcome of one request: a reply, an ACK, nothing expected, or why it failed.
+
+    ``values`` are the reply's registers, decoded (once, when the reply was judged); ``error``
+    and ``message`` say why it failed ("timeout", "short_read", "checksum", "packet", "nack";
+    :attr:`outcome` tells the kinds of "packet" apart).
+    """
 
     servo_id: int
-    ok: bool
+    outcome: ReadOutcome
     reply: proto.ReplyPacket | None = None
     attempts: int = 1
-    error: str | None = None  # "timeout", "short_read", "checksum", "packet", "nack"
     message: str | None = None
+    values: dict[str, float] | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.outcome is ReadOutcome.OK
+
+    @property
+    def error(self) -> str | None:
+        return self.outcome.error
+
+    @property
+    def status(self) -> proto.ReplyFlag:
+        """The reply's status flags (NONE without a reply)."""
+        return proto.ReplyFlag.NONE if self.reply is None else self.reply.status
 
 
 @dataclass(frozen=True)
@@ -121,7 +166,9 @@ class ReadPlan:
 
     servo_ids: tuple[int, ...]
     fields: tuple[str, ...] | None = None
-    _requests: dict[int, bytes] = field(default_factory=dict, init=False, repr=False, compare=False)
+    _requests: dict[int, Request] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
 
     def __post_init__(self) -> None:
         if not self.servo_ids:
@@ -134,11 +181,11 @@ class ReadPlan:
         for servo_id in self.servo_ids:
             self._requests[servo_id] = self._build(servo_id)
 
-    def _build(self, servo_id: int) -> bytes:
+    def _build(self, servo_id: int) -> Request:
         if self.fields is None:
-            return proto.read_block(servo_id, proto.ReplySelect.PRESENT)
+            return requests.read_block(servo_id, proto.ReplySelect.PRESENT)
         start, end = self.span
-        return proto.read_memory(servo_id, start, end - start)
+        return requests.read_memory(servo_id, start, end - start)
 
     @property
     def span(self) -> tuple[int, int]:
@@ -149,7 +196,8 @@ class ReadPlan:
         regs = [proto.REGISTER[name] for name in self.fields]
         return min(r.address for r in regs), max(r.end for r in regs)
 
-    def request(self, servo_id: int) -> bytes:
+    def request(self, servo_id: int) -> Request:
+        """The read of ``servo_id``, encoded when the plan was made (KeyError if not planned)."""
         return self._requests[servo_id]
 
     @property
@@ -204,10 +252,19 @@ class Bus:
         self.counters = LineCounters()
         self.per_servo: dict[int, LineCounters] = {}
         self._lock = asyncio.Lock()
-        self._framer = proto.Framer("reply")
         self._line_free_at = 0.0  # loop time at which the bytes already written are out
         self._last_warning: dict[tuple[int, str], float] = {}
         self._suppressed: dict[tuple[int, str], int] = {}
+
+    @property
+    def config(self) -> BusConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: BusConfig) -> None:
+        self._config = config
+        self._byte_time_s = config.byte_time_s
+        self._limits = Limits(PLAUSIBLE_RANGES) if config.plausibility_check else None
 
     # ----------------------------------------------------------------------------- counters
 
@@ -217,11 +274,29 @@ class Bus:
             counters = self.per_servo[servo_id] = LineCounters()
         return counters
 
+    def _counters_of(self, servo_id: int) -> LineCounters | None:
+        """The servo's own counters (None for a long packet's or a broadcast's ID)."""
+        if proto.MIN_SERVO_ID <= servo_id <= proto.MAX_SERVO_ID:
+            return self.servo_counters(servo_id)
+        return None
+
     def _count(self, servo_id: int | None, name: str, amount: int = 1) -> None:
         setattr(self.counters, name, getattr(self.counters, name) + amount)
         if servo_id is not None and proto.MIN_SERVO_ID <= servo_id <= proto.MAX_SERVO_ID:
             sc = self.servo_counters(servo_id)
             setattr(sc, name, getattr(sc, name) + amount)
+
+    def _tally(self, sc: LineCounters, exchange: Exchange) -> None:
+        """Add what one attempt's exchange saw to the bus's and the servo's counters."""
+        c = self.counters
+        c.rx_bytes += exchange.rx_bytes
+        sc.rx_bytes += exchange.rx_bytes
+        if exchange.troubled:
+            for name in _TROUBLE:
+                amount = getattr(exchange, name)
+                if amount:
+                    setattr(c, name, getattr(c, name) + amount)
+                    setattr(sc, name, getattr(sc, name) + amount)
 
     def _warn(self, servo_id: int, kind: str, message: str) -> None:
         key = (servo_id, kind)
@@ -247,22 +322,28 @@ class Bus:
         """True from a failure of the transport until :meth:`reopen` has succeeded."""
         return self.lost_error is not None
 
+    def _refuse_if_lost(self) -> None:
+        if self.lost_error is not None:
+            raise BusLostError(f"the bus on {self.transport.name} is lost: {self.lost_error}")
+
+    def _lose(self, exc: Exception) -> BusLostError:
+        """The port failed: close it (a re-plugged adapter gets its device node back) and say
+        so; every call refuses until :meth:`reopen`."""
+        self.lost_error = str(exc) or type(exc).__name__
+        with contextlib.suppress(Exception):
+            self.transport.close()
+        return BusLostError(f"the bus on {self.transport.name} is lost: {self.lost_error}")
+
     @contextlib.contextmanager
     def _on_the_line(self) -> Iterator[None]:
         """Turn a failure of the transport into :class:`BusLostError` (and refuse while lost)."""
-        if self.lost_error is not None:
-            raise BusLostError(f"the bus on {self.transport.name} is lost: {self.lost_error}")
+        self._refuse_if_lost()
         try:
             yield
         except BusLostError:
             raise
         except (TransportError, OSError) as exc:  # pyserial's SerialException is an OSError
-            self.lost_error = str(exc) or type(exc).__name__
-            with contextlib.suppress(Exception):  # let go of the device node: a re-plugged
-                self.transport.close()  # adapter gets it back
-            raise BusLostError(
-                f"the bus on {self.transport.name} is lost: {self.lost_error}"
-            ) from exc
+            raise self._lose(exc) from exc
 
     async def reopen(self) -> None:
         """Open the line again (in a worker thread: opening a tty may take a while) and use it.
@@ -283,29 +364,27 @@ class Bus:
         with contextlib.suppress(Exception):
             self.transport.close()
         self.transport = transport
-        self._framer.clear()
         self._line_free_at = 0.0
         self.lost_error = None
 
     # ----------------------------------------------------------------------------- transactions
 
-    async def send(self, packet: bytes) -> None:
+    async def send(self, packet: bytes | Request) -> None:
         """Send a packet that no servo answers (a long packet or a broadcast)."""
-        decoded = proto.decode_command(packet)
-        servo_id = decoded.servo_id if isinstance(decoded, proto.CommandPacket) else None
-        if isinstance(decoded, proto.CommandPacket) and proto.expected_reply_bytes(decoded):
+        request = packet if isinstance(packet, Request) else requests.from_packet(packet)
+        if request.expect is not Expect.NOTHING:
             raise ProtocolError("send() is for packets without a reply; use transact()")
         with self._on_the_line():
             async with self._lock:
-                await self._write(packet, servo_id)
-                if self.config.echo:
-                    await self._consume_echo(packet, servo_id)
+                await self._write(request.packet, self._counters_of(request.servo_id))
+                if self._config.echo:
+                    await self._consume_echo(request.packet, request.servo_id)
 
-    async def _consume_echo(self, packet: bytes, servo_id: int | None) -> None:
+    async def _consume_echo(self, packet: bytes, servo_id: int) -> None:
         # An echoing adapter returns the packet while it goes out; take it off the line now so
         # that it cannot be mistaken for (or collide with) the next transaction's bytes.
         loop = asyncio.get_running_loop()
-        deadline = self._line_free_at + self.config.timeout_margin_s
+        deadline = self._line_free_at + self._config.timeout_margin_s
         got = bytearray()
         while len(got) < len(packet):
             chunk = await self.transport.read(len(packet) - len(got), deadline)
@@ -322,160 +401,120 @@ class Bus:
     ) -> None:
         """Every goal position in one long packet."""
         if angles_deg:
-            await self.send(proto.goal_positions(angles_deg, goal_time_s))
+            await self.send(requests.goal_positions(angles_deg, goal_time_s))
 
-    async def _write(self, packet: bytes, servo_id: int | None) -> None:
-        loop = asyncio.get_running_loop()
-        start = max(loop.time(), self._line_free_at)
-        self._line_free_at = start + len(packet) * self.config.byte_time_s
+    async def _write(self, packet: bytes, sc: LineCounters | None) -> None:
+        """Write ``packet`` (counted for the bus and, if given, one servo's counters ``sc``)."""
+        start = asyncio.get_running_loop().time()
+        start = max(start, self._line_free_at)
+        self._line_free_at = start + len(packet) * self._byte_time_s
         await self.transport.write(packet)
-        self._count(servo_id, "tx_bytes", len(packet))
+        self.counters.tx_bytes += len(packet)
+        if sc is not None:
+            sc.tx_bytes += len(packet)
 
-    async def transact(self, request: bytes, retries: int | None = None) -> Transaction:
+    async def transact(self, request: bytes | Request, retries: int | None = None) -> Transaction:
         """Send ``request`` and wait for its reply (or ACK), retrying up to the configured bound
         (or ``retries``, for a read that must not take long, such as probing a dead servo).
 
+        ``request`` is best a :class:`Request` (a read plan's, or one from
+        :mod:`controller.bus.requests`): bytes are decoded first to learn what they ask for.
         Never raises for anything a servo or the line did (see :class:`Transaction`), only
         :class:`BusLostError` when the port itself fails.
         """
-        with self._on_the_line():
+        self._refuse_if_lost()
+        try:
             return await self._transact(request, retries)
+        except BusLostError:
+            raise
+        except (TransportError, OSError) as exc:  # pyserial's SerialException is an OSError
+            raise self._lose(exc) from exc
 
-    async def _transact(self, request: bytes, retries: int | None) -> Transaction:
-        bound = self.config.retries if retries is None else retries
-        decoded = proto.decode_command(request)
-        if not isinstance(decoded, proto.CommandPacket) or decoded.servo_id == proto.BROADCAST_ID:
+    async def _transact(self, request: bytes | Request, retries: int | None) -> Transaction:
+        if not isinstance(request, Request):
+            request = requests.from_packet(request)
+        servo_id = request.servo_id
+        if servo_id in _NOBODY:  # a long packet or a broadcast: nobody answers
             await self.send(request)
-            return Transaction(servo_id=0, ok=True)
-        servo_id = decoded.servo_id
-        expected = proto.expected_reply_bytes(decoded)
-        expected_range = proto.reply_range(decoded)
-        self._count(servo_id, "requests")
-        if expected == 0:
+            return Transaction(0, ReadOutcome.OK)
+        bound = self._config.retries if retries is None else retries
+        counters = self.counters
+        # (a servo ID out of range, which no builder makes, is counted for the bus alone)
+        sc = self.servo_counters(servo_id) if request.single else LineCounters()
+        counters.requests += 1
+        sc.requests += 1
+        if request.expect is Expect.NOTHING:
             async with self._lock:
-                await self._write(request, servo_id)
-            self._count(servo_id, "replies")
-            return Transaction(servo_id, ok=True)
-        error: str | None = None
-        message = ""
+                await self._write(request.packet, sc)
+            counters.replies += 1
+            sc.replies += 1
+            return Transaction(servo_id, ReadOutcome.OK)
         attempts = 0
+        event: Reply | Failure = Failure(ReadOutcome.TIMEOUT, "")  # what no attempt at all says
         async with self._lock:
             while attempts <= bound:
                 attempts += 1
-                if attempts > 1:
-                    self._count(servo_id, "retries")
-                result, error, message = await self._attempt(
-                    request, servo_id, expected, expected_range
-                )
-                if error is None:
-                    self._count(servo_id, "replies")
-                    return Transaction(servo_id, ok=True, reply=result, attempts=attempts)
-        self._count(servo_id, "failures")
-        error = error or "timeout"
-        self._warn(servo_id, error, message)
-        return Transaction(servo_id, ok=False, attempts=attempts, error=error, message=message)
+                event = await self._attempt(request, sc)
+                if isinstance(event, Reply):
+                    counters.replies += 1
+                    sc.replies += 1
+                    return Transaction(
+                        servo_id, ReadOutcome.OK, event.packet, attempts, values=event.values
+                    )
+                if attempts <= bound:
+                    counters.retries += 1
+                    sc.retries += 1
+        assert isinstance(event, Failure)
+        counters.failures += 1
+        sc.failures += 1
+        error = event.outcome.error or "timeout"
+        self._warn(servo_id, error, event.message)
+        return Transaction(servo_id, event.outcome, None, attempts, event.message)
 
-    async def _attempt(
-        self, request: bytes, servo_id: int, expected: int, expected_range: tuple[int, int] | None
-    ) -> tuple[proto.ReplyPacket | None, str | None, str]:
+    async def _attempt(self, request: Request, sc: LineCounters) -> Reply | Failure:
+        """Write ``request`` once and drive its :class:`Exchange` with what the line returns."""
         loop = asyncio.get_running_loop()
         # Give the loop a turn: a line that answers at once (the in-process simulator) would
         # otherwise never suspend a cycle of transactions, and starve every other task.
         await asyncio.sleep(0)
-        stale = self.transport.discard_input()
+        transport = self.transport
+        stale = transport.discard_input()
         if stale:
-            self._count(servo_id, "junk_bytes", stale)
-        self._framer.clear()
-        await self._write(request, servo_id)
-        cfg = self.config
-        window_s = cfg.return_delay_s + expected * cfg.byte_time_s + cfg.timeout_margin_s
+            self.counters.junk_bytes += stale
+            sc.junk_bytes += stale
+        await self._write(request.packet, sc)
+        cfg = self._config
+        window_s = cfg.return_delay_s + request.reply_bytes * self._byte_time_s
+        window_s += cfg.timeout_margin_s
         deadline = self._line_free_at + window_s  # from when the request has left the wire
-        echo_left = len(request) if cfg.echo else 0
-        received = 0
-        failure: tuple[str, str] | None = None
-        while True:
-            chunk = await self.transport.read(4096, deadline)
-            if not chunk:
-                break
-            self._count(servo_id, "rx_bytes", len(chunk))
-            if echo_left:
-                head = chunk[:echo_left]
-                sent = request[len(request) - echo_left : len(request) - echo_left + len(head)]
-                if head != sent:
-                    self._count(servo_id, "echo_errors")
-                echo_left -= len(head)
-                chunk = chunk[len(head) :]
-                if not chunk:
-                    continue
-            received += len(chunk)
-            if expected == 1:
-                return self._ack(chunk[0], servo_id)
-            for item in self._framer.feed(chunk):
-                if isinstance(item, proto.FrameError):
-                    failure = self._frame_error(item, servo_id)
-                    continue
-                assert isinstance(item, proto.ReplyPacket)
-                problem = self._check_reply(item, servo_id, expected_range)
-                if problem is None:
-                    self._line_free_at = loop.time()
-                    return item, None, ""
-                self._count(servo_id, "packet_errors")
-                failure = ("packet", problem)
-            if failure is not None and received >= expected:
-                break  # the servo has finished talking and nothing good came: retry now
-        self._line_free_at = max(self._line_free_at, loop.time())
-        if failure is not None:
-            return None, failure[0], failure[1]
-        if received:
-            self._count(servo_id, "short_reads")
-            return None, "short_read", f"reply stopped after {received} of {expected} bytes"
-        self._count(servo_id, "timeouts")
-        return None, "timeout", f"no reply within {1000 * window_s:.1f} ms"
-
-    def _ack(self, byte: int, servo_id: int) -> tuple[None, str | None, str]:
-        if byte == proto.ACK_BYTE:
-            return None, None, ""
-        self._count(servo_id, "packet_errors")
-        if byte == proto.NACK_BYTE:
-            return None, "nack", "servo answered NACK"
-        return None, "packet", f"expected ACK 07, got {byte:02X}"
-
-    def _frame_error(self, item: proto.FrameError, servo_id: int) -> tuple[str, str] | None:
-        if item.kind == "junk":
-            self._count(servo_id, "junk_bytes", len(item.data))
-            return None
-        if item.kind == "checksum":
-            self._count(servo_id, "checksum_errors")
-            return "checksum", item.message
-        self._count(servo_id, "packet_errors")
-        return "packet", item.message
-
-    def _check_reply(
-        self, reply: proto.ReplyPacket, servo_id: int, expected_range: tuple[int, int] | None
-    ) -> str | None:
-        if reply.servo_id != servo_id:
-            return f"reply from servo {reply.servo_id}, expected {servo_id}"
-        if expected_range is not None and (reply.address, len(reply.data)) != expected_range:
-            return (
-                f"reply covers {reply.address}+{len(reply.data)}, "
-                f"expected {expected_range[0]}+{expected_range[1]}"
-            )
-        if self.config.plausibility_check:
-            for name, value in reply.fields().items():
-                bounds = PLAUSIBLE_RANGES.get(name)
-                if bounds is not None and not bounds[0] <= value <= bounds[1]:
-                    return f"implausible {name} {value}"
-        return None
+        exchange = Exchange(request, echo=cfg.echo, limits=self._limits, window_s=window_s)
+        try:
+            while True:
+                chunk = await transport.read(4096, deadline)
+                event = exchange.feed(chunk) if chunk else exchange.end()
+                if event is not NEED_MORE:
+                    break
+        finally:
+            self._tally(sc, exchange)
+        if chunk and request.expect is Expect.ACK:
+            pass  # an ACK's verdict leaves the line's clock alone (as it always has)
+        elif isinstance(event, Reply):
+            self._line_free_at = loop.time()
+        else:
+            self._line_free_at = max(self._line_free_at, loop.time())
+        assert not isinstance(event, NeedMore)
+        return event
 
     # ----------------------------------------------------------------------------- the cycle
 
     async def read(
         self, servo_id: int, plan: ReadPlan
     ) -> tuple[dict[str, float] | None, proto.ReplyFlag]:
+        """One read of ``servo_id`` per ``plan``: its values (None if it failed) and status."""
         result = await self.transact(plan.request(servo_id))
         if result.reply is None:
             return None, proto.ReplyFlag.NONE
-        return result.reply.fields(), result.reply.status
+        return result.values, result.reply.status
 
     async def cycle(
         self,
@@ -502,7 +541,8 @@ class Bus:
     async def write_register(self, servo_ids: Sequence[int], name: str, value: float) -> None:
         """Write one register on several servos in one long packet (no reply)."""
         reg = proto.REGISTER[name]
-        await self.send(proto.long_write(reg.address, {i: reg.encode(value) for i in servo_ids}))
+        records = {i: reg.encode(value) for i in servo_ids}
+        await self.send(requests.long_write(reg.address, records))
 
     def close(self) -> None:
         self.transport.close()

@@ -1,10 +1,11 @@
 """Bytes in and out of a serial line without ever blocking the asyncio event loop.
 
 One class, :class:`SerialTransport`, drives anything pyserial can open: a real tty (a USB-RS485
-adapter or an on-board UART), a pseudo-terminal (the simulator in its own process), or a URL
-handler such as ``sim://`` (the in-process simulator). The port is put in non-blocking mode
-(``timeout=0``, ``write_timeout=0``); reads wait on ``loop.add_reader(port.fileno())`` and so cost
-the loop nothing while the line is quiet. A port without a file descriptor falls back to reads
+adapter or an on-board UART), a pseudo-terminal (the simulator in its own process), or a port
+that a transport backend opens for its URL scheme (``controller.bus.backends``), whose opener
+:func:`open_serial` takes. The port is put in non-blocking mode (``timeout=0``,
+``write_timeout=0``); reads wait on ``loop.add_reader(port.fileno())`` and so cost the loop
+nothing while the line is quiet. A port without a file descriptor falls back to reads
 in a worker thread with a short poll, so even then nothing blocks the loop.
 
 Linux extras that a real adapter wants and a pty or some USB adapters refuse (they answer
@@ -18,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import termios
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -62,20 +64,22 @@ class SerialOptions:
     low_latency: bool = True  # ask the driver to hand bytes over at once (ASYNC_LOW_LATENCY)
 
 
-def _with_sim_handler() -> None:
-    # The simulator registers itself with pyserial by package name; importing it is left to
-    # pyserial, so the controller has no import-time dependency on sim/.
-    if "sim" not in serial.protocol_handler_packages:
-        serial.protocol_handler_packages.append("sim")
+#: Opens a port in non-blocking mode (a transport backend's, for its URL scheme).
+Opener = Callable[[], serial.SerialBase]
 
 
-def open_serial(url: str, options: SerialOptions | None = None) -> serial.SerialBase:
-    """Open ``url`` (a device path, a /dev/pts path or ``sim://...``) in non-blocking mode."""
+def open_serial(
+    url: str, options: SerialOptions | None = None, opener: Opener | None = None
+) -> serial.SerialBase:
+    """Open ``url`` (a device path, a /dev/pts path or a pyserial URL) in non-blocking mode,
+    with ``opener`` if given (a backend's, for a URL of its scheme), else with pyserial."""
     opts = options or SerialOptions()
-    if url.startswith("sim://"):
-        _with_sim_handler()
     try:
-        port = serial.serial_for_url(url, baudrate=opts.baud, timeout=0)
+        port = (
+            opener()
+            if opener is not None
+            else serial.serial_for_url(url, baudrate=opts.baud, timeout=0)
+        )
     except (serial.SerialException, ValueError, OSError) as exc:
         raise TransportError(
             f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
@@ -125,8 +129,10 @@ class SerialTransport:
             port.write_timeout = None
 
     @classmethod
-    def open(cls, url: str, options: SerialOptions | None = None) -> SerialTransport:
-        return cls(open_serial(url, options), name=url)
+    def open(
+        cls, url: str, options: SerialOptions | None = None, opener: Opener | None = None
+    ) -> SerialTransport:
+        return cls(open_serial(url, options, opener), name=url)
 
     @property
     def uses_fd(self) -> bool:

@@ -9,8 +9,10 @@ only one and its config is sound:
 2. logging (``controller.daemon.logs``: JSON lines with journald priorities, readable on a
 terminal);
 3. the socket (``controller.daemon.server``): a second daemon on the same socket stops here, exit 1;
-4. the bus: the serial port, or the in-process simulated robot for ``sim://`` ports (built from
-   the ``robot`` and ``sim`` sections of the config);
+4. the bus: the serial port, or a port of a transport backend's URL scheme
+   (``controller.bus.backends``; ``sim://``: the in-process simulated robot, which the simulator
+   builds from the ``robot`` and ``sim`` sections of the config), and the fault injector of the
+   simulator if there is one (the backend's, or a separate simulator's ``sim.control_socket``);
 5. the runtime (``controller.daemon.runtime``): torque on, every servo read, then the control loop;
    READY=1 to systemd once the loop has run its first cycle.
 
@@ -25,7 +27,7 @@ it every ``bus.reconnect_interval_s`` and reports it (status, STATUS=), and only
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import functools
 import os
 import signal
 import sys
@@ -34,17 +36,18 @@ from typing import Any
 
 import structlog
 
+from controller.bus.backends import BACKENDS, Backend, FaultInjector, backend_for, scheme_of
 from controller.bus.bus import Bus
-from controller.bus.transport import SerialOptions, SerialTransport
-from controller.daemon.config import Config, load_config, with_overrides
+from controller.bus.transport import Opener, SerialOptions, SerialTransport
+from controller.daemon.config import Config, backend_context, load_config, with_overrides
 from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime, RuntimeSettings
 from controller.daemon.sdnotify import Notifier
 from controller.daemon.server import ControlServer
-from wormcore.wire import CommandError
 from wormcore.cliutil import EXIT_USAGE, OneLineParser
 from wormcore.errors import ConfigError, WormdError
+from wormcore.wire import CommandError
 
 log = structlog.get_logger("wormd")
 
@@ -68,35 +71,6 @@ def parse_args(argv: list[str] | None) -> Any:
 
 def socket_path(config: Config) -> Path:
     return Path(config.socket.path) if config.socket.path else default_socket_path()
-
-
-def build_sim_robot(config: Config) -> tuple[Any, bool]:
-    """The simulated robot behind a ``sim://NAME`` port, registered under NAME for the bus.
-
-    If a robot is registered under NAME already (a test's or a harness's), that one is used.
-    Returns the robot and whether it was made here.
-    """
-    from sim.protocol_sim import get_robot, is_registered, parse_url, register_robot  # noqa: PLC0415
-    from sim.robot import SimRobot  # noqa: PLC0415
-
-    url = parse_url(config.bus.port)
-    if is_registered(url.name):  # a test or a harness put its own robot there
-        return get_robot(url.name), False
-    robot = SimRobot(
-        RuntimeSettings.world_params(config),
-        servo_ids=[list(ids) for ids in config.robot.ids_by_segment()],
-        seed=config.sim.seed,
-        wire_time=config.sim.wire_time,
-        baud=config.bus.baud,
-        echo=config.bus.echo,
-    )
-    if config.sim.faults:
-        from sim.faults import load_scenario  # noqa: PLC0415
-
-        for fault in load_scenario(config.sim.faults):
-            robot.inject(fault)
-    register_robot(url.name, robot)
-    return robot, True
 
 
 async def run(config: Config, notifier: Notifier | None = None) -> int:
@@ -130,27 +104,34 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
     await server.start()
     transport = None
     bus: Bus | None = None
-    made_robot = False
+    port = config.bus.port
+    backend: Backend | None = None
+    injector: FaultInjector | None = None
     try:
-        sim_robot = None
-        port = config.bus.port
-        if config.bus.is_sim:
-            sim_robot, made_robot = build_sim_robot(config)
         options = SerialOptions(
             baud=config.bus.baud, rs485=config.bus.rs485, low_latency=config.bus.low_latency
         )
-        transport = SerialTransport.open(port, options)
+        opener: Opener | None = None
+        scheme = scheme_of(port)
+        if scheme is not None and scheme in BACKENDS:  # sim://; else a device path, or a URL
+            backend = backend_for(scheme)  # that pyserial opens itself (loop://, socket://)
+            opener = functools.partial(backend.open, port, backend_context(config, scheme))
+        transport = SerialTransport.open(port, options, opener)
+        if backend is not None:
+            injector = backend.injector(port)
+        elif config.sim.control_socket:  # a separate simulator on the port's terminal
+            injector = backend_for("sim").remote_injector(config.sim.control_socket)
         bus = Bus(
             transport,
             config.bus.bus_config(),
-            reopen=lambda: SerialTransport.open(port, options),  # after a loss, in a thread
+            reopen=lambda: SerialTransport.open(port, options, opener),  # after a loss, in a thread
         )
         runtime = Runtime(
             RuntimeSettings.from_config(config),
             bus,
             notifier=notifier,
             publish=server.publish,
-            sim_robot=sim_robot,
+            injector=injector,
         )
         await runtime.start()
         for signum in (signal.SIGTERM, signal.SIGINT):
@@ -180,11 +161,10 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             bus.close()  # the port it has now (reopened ones replace the first)
         elif transport is not None:
             transport.close()
-        if made_robot:
-            from sim.protocol_sim import parse_url, unregister  # noqa: PLC0415
-
-            with contextlib.suppress(Exception):
-                unregister(parse_url(config.bus.port).name)
+        if injector is not None:
+            await injector.close()
+        if backend is not None:
+            backend.release(port)  # the robot it made, if it made one
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import structlog
 
+from controller.bus.backends import FaultInjector, InjectableFault
 from controller.bus.bus import Bus, ReadPlan
 from controller.daemon.config import (
     Config,
@@ -68,17 +69,17 @@ from controller.daemon.learn import (
 from controller.daemon.paths import default_state_dir
 from controller.daemon.refine import Refiner
 from controller.daemon.sdnotify import Notifier
-from wormcore.wire import CommandError
 from controller.robot.health import CORRUPT, MISS, OK, Failure, HealthMonitor
 from controller.robot.odometry import Odometer
 from controller.robot.segments import ServoMap, make_segments
 from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
 from wormcore import protocol as proto
-from wormcore.errors import BusLostError, ConfigError
+from wormcore.errors import BusLostError, ConfigError, WormdError
 from wormcore.gaits import Gait, regressive_wave, two_motion_gait
 from wormcore.kinematics import contact_angle_deg
 from wormcore.layout import MIN_WORKING_SEGMENTS
 from wormcore.params import RobotParams
+from wormcore.wire import CommandError
 
 log = structlog.get_logger(__name__)
 
@@ -185,7 +186,7 @@ class StepFault:
     then where it took effect: the cycle that step began in and the simulator's time."""
 
     at_step: int
-    fault: Any  # a sim.faults.Fault (the simulator only: sim is imported where it is used)
+    fault: InjectableFault  # parsed by the runtime's FaultInjector
     state: str = (
         "pending"  # pending, forwarding (to a separate simulator), injected, failed, cleared
     )
@@ -230,7 +231,6 @@ class RuntimeSettings:
     telemetry_hz: float
     lockstep: bool  # time is cycles x period, shared with a lockstep simulator
     state_dir: Path
-    sim_control_socket: Path | None  # a separate simulator's (sim.control_socket), for faults
     health: HealthConfig
     relearn: RelearnConfig
     refine: RefineConfig
@@ -290,9 +290,6 @@ class RuntimeSettings:
             state_dir=Path(config.state_dir) if config.state_dir else default_state_dir(),
             reconnect_interval_s=config.bus.reconnect_interval_s,
             lost_exit_s=config.bus.lost_exit_s,
-            sim_control_socket=Path(config.sim.control_socket)
-            if config.sim.control_socket
-            else None,
         )
 
 
@@ -306,14 +303,14 @@ class Runtime:
         *,
         notifier: Notifier | None = None,
         publish: Callable[[dict[str, Any]], None] | None = None,
-        sim_robot: Any = None,
+        injector: FaultInjector | None = None,
         gaits: Mapping[str, Gait] | None = None,
     ) -> None:
         self.settings = settings
         self.bus = bus
         self.notifier = notifier
         self.publish = publish
-        self.sim_robot = sim_robot
+        self.injector = injector  # a simulator's faults (the fault command), if there is one
         self.servo_map = settings.servo_map
         n = self.servo_map.n_segments
         self.n_segments = n
@@ -415,7 +412,6 @@ class Runtime:
         self._estop_pending = False  # an estop while lost: torque off once the bus is back
         self.step_faults: list[StepFault] = []  # faults at a gait step, pending and past
         self._step_faults_due: list[StepFault] = []  # to forward before the next goal packet
-        self._sim_control: Any = None  # a sim.control.SimControlClient, made when first needed
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -979,8 +975,6 @@ class Runtime:
             except BusLostError as exc:
                 log.error("shutdown_without_bus", error=str(exc))
         # "hold": the servos keep their last goals with torque on; the robot stays gripping.
-        if self._sim_control is not None:
-            await self._sim_control.close()
         log.info("shutdown", mode=self.settings.on_shutdown, state=self.state.value)
 
     async def _torque_off(self) -> None:
@@ -1382,21 +1376,20 @@ class Runtime:
     async def _cmd_fault(self, args: dict[str, Any]) -> dict[str, Any]:
         """Inject or clear a simulated fault (the simulator only; see ``sim.faults``).
 
-        Into the in-process simulator (``bus.port: sim://...``), or through the control socket
-        of a separate one (``sim.control_socket``: ``wormsim --pty --control PATH``). With
-        ``at_step`` the fault waits until the loop begins that gait step (``status`` ``gait.step``
-        counts them; 0 is the first step walked): see :meth:`_step_began`. With ``duration_s``
-        the simulator clears it that long after it took effect, on its own clock.
+        Through the runtime's fault injector: the in-process simulator's (``bus.port:
+        sim://...``), or the control socket of a separate one (``sim.control_socket``: ``wormsim
+        --pty --control PATH``). With ``at_step`` the fault waits until the loop begins that gait
+        step (``status`` ``gait.step`` counts them; 0 is the first step walked): see
+        :meth:`_step_began`. With ``duration_s`` the simulator clears it that long after it took
+        effect, on its own clock.
         """
-        if self.sim_robot is None and self.settings.sim_control_socket is None:
+        injector = self.injector
+        if injector is None:
             raise CommandError(
                 "not_sim",
                 "fault injection works only on the simulated robot (bus.port sim://, or "
                 "sim.control_socket for a wormsim --pty --control)",
             )
-        from sim.faults import PARAMETER_OF, Fault, FaultKind, check_targets  # noqa: PLC0415
-
-        parameters = sorted({name for name in PARAMETER_OF.values() if name is not None})
         allowed: dict[str, tuple[type, ...]] = {
             "action": (str,),
             "servo": (int,),
@@ -1405,52 +1398,27 @@ class Runtime:
             "duration_s": (int, float),
             "at_step": (int,),
         }
-        allowed |= dict.fromkeys(parameters, (int, float))
+        allowed |= dict.fromkeys(injector.parameters, (int, float))
         self._check_args(args, allowed)
         action = args.get("action")
         servo, segment = args.get("servo"), args.get("segment")
         if action == "clear":
-            if self.sim_robot is not None:
-                try:
-                    count = self.sim_robot.clear(servo_id=servo, segment=segment)
-                except ValueError as exc:
-                    raise CommandError("bad_args", str(exc)) from None
-            else:
-                targets = {
-                    k: v for k, v in (("servo", servo), ("segment", segment)) if v is not None
-                }
-                count = int((await self._sim_request("clear", **targets))["cleared"])
+            try:
+                count = await injector.clear(servo, segment)
+            except ValueError as exc:
+                raise CommandError("bad_args", str(exc)) from None
+            except WormdError as exc:
+                raise CommandError("sim_unreachable", str(exc)) from None
             count += self._drop_step_faults(servo, segment)
             log.info("faults_cleared", servo=servo, segment=segment, count=count)
             return {"cleared": count}
         if action != "inject":
             raise CommandError("bad_args", f"action must be 'inject' or 'clear', got {action!r}")
-        try:
-            kind = FaultKind(str(args.get("kind")))
-        except ValueError:
-            known = ", ".join(k.value for k in FaultKind)
-            raise CommandError(
-                "bad_args", f"unknown fault kind {args.get('kind')!r} (kinds: {known})"
-            ) from None
-        wanted = PARAMETER_OF[kind]
-        given = [name for name in parameters if name in args]
-        if [name for name in given if name != wanted]:
-            raise CommandError(
-                "bad_args",
-                f"a {kind.value} fault takes {wanted or 'no parameter'}, got {', '.join(given)}",
-            )
         duration = args.get("duration_s")
         try:
-            fault = Fault(
-                kind=kind,
-                servo=servo,
-                segment=segment,
-                value=None if wanted is None else args.get(wanted),
-                duration_s=duration,
-            )
-            check_targets([fault], self.n_segments, self.servo_map.all_ids, path="fault")
-        except (ValueError, ConfigError) as exc:
-            raise CommandError("bad_args", str(exc).removeprefix("fault[0].")) from None
+            fault = injector.parse(args, self.n_segments, self.servo_map.all_ids)
+        except ValueError as exc:
+            raise CommandError("bad_args", str(exc)) from None
         at_step = args.get("at_step")
         if at_step is not None:
             if at_step < 0:
@@ -1466,71 +1434,50 @@ class Runtime:
             self.step_faults.append(StepFault(at_step, fault))
             log.warning("fault_pending", fault=fault.describe(), at_step=at_step)
             return {"pending": fault.describe(), "at_step": at_step, "duration_s": duration}
-        if self.sim_robot is not None:
-            try:
-                self.sim_robot.inject(fault)
-            except ValueError as exc:
-                raise CommandError("bad_args", str(exc)) from None
-        else:
-            await self._sim_request("inject", fault=fault.to_dict())
+        try:
+            await injector.inject(fault)
+        except ValueError as exc:
+            raise CommandError("bad_args", str(exc)) from None
+        except WormdError as exc:
+            raise CommandError("sim_unreachable", str(exc)) from None
         log.warning("fault_injected", fault=fault.describe(), duration_s=duration)
         return {"injected": fault.describe(), "duration_s": duration}
 
-    async def _sim_request(self, cmd: str, **fields: Any) -> dict[str, Any]:
-        """One request to the separate simulator's control socket; its errors as CommandErrors."""
-        from sim.control import (  # noqa: PLC0415 - the simulator only
-            SimControlClient,
-            SimControlError,
-            SimControlRefusedError,
-        )
-
-        if self._sim_control is None:
-            assert self.settings.sim_control_socket is not None
-            self._sim_control = SimControlClient(self.settings.sim_control_socket)
-        try:
-            result: dict[str, Any] = await self._sim_control.request(cmd, **fields)
-        except SimControlRefusedError as exc:
-            raise CommandError("bad_args", f"the simulator refused: {exc.message}") from None
-        except SimControlError as exc:
-            raise CommandError("sim_unreachable", str(exc)) from None
-        return result
-
     def _step_began(self) -> None:
         """Gait step ``steps_done`` begins (in ``_advance``): the faults waiting for it take
-        effect now. The in-process simulator gets them at once; for a separate one they are
-        forwarded before this cycle ends (``_forward_step_faults``), so before the step's first
-        goal packet, which in lockstep is also before the simulator's clock moves on."""
+        effect now. They go to the injector before this cycle ends (``_forward_step_faults``),
+        so before the step's first goal packet, which in lockstep is also before the
+        simulator's clock moves on; to a separate simulator they are "forwarding" until it
+        acknowledges them."""
+        assert self.injector is not None  # step faults are made by the fault command only
         for pending in self.step_faults:
             if pending.state != "pending" or pending.at_step > self.steps_done:
                 continue
             pending.cycle = self.health.cycle
-            if self.sim_robot is None:
+            if self.injector.forwards:
                 pending.state = "forwarding"
-                self._step_faults_due.append(pending)
-                continue
-            try:
-                pending.sim_at_s = float(self.sim_robot.inject(pending.fault))
-                pending.state = "injected"
-            except ValueError as exc:
-                pending.state, pending.error = "failed", str(exc)
-            log.warning("step_fault", step=self.steps_done, **pending.as_dict())
+            self._step_faults_due.append(pending)
 
     async def _forward_step_faults(self) -> None:
-        """Send the faults of the step that began to the separate simulator, waiting for each
-        acknowledgement; one that cannot be sent is reported (status, log), never fatal."""
+        """Inject the faults of the step that began, waiting for each (a separate simulator's
+        acknowledgement); one that cannot be injected is reported (status, log), never fatal."""
+        injector = self.injector
+        assert injector is not None
         due, self._step_faults_due = self._step_faults_due, []
         for pending in due:
-            if pending.state != "forwarding":  # cleared while an earlier one was on its way
+            if pending.state == "cleared":  # cleared while an earlier one was on its way
                 continue
             try:
-                result = await self._sim_request("inject", fault=pending.fault.to_dict())
-            except CommandError as exc:
-                pending.state, pending.error = "failed", exc.message
-                log.error("step_fault_not_forwarded", **pending.as_dict())
+                at_s = await injector.inject(pending.fault)
+            except (ValueError, WormdError) as exc:
+                pending.state, pending.error = "failed", str(exc)
+                if injector.forwards:
+                    log.error("step_fault_not_forwarded", **pending.as_dict())
+                else:
+                    log.warning("step_fault", step=pending.at_step, **pending.as_dict())
                 continue
             pending.state = "injected"
-            at_s = result.get("at_s")
-            pending.sim_at_s = float(at_s) if isinstance(at_s, int | float) else None
+            pending.sim_at_s = float(at_s) if at_s is not None else None
             log.warning("step_fault", step=pending.at_step, **pending.as_dict())
 
     def _drop_step_faults(self, servo: int | None, segment: int | None) -> int:
@@ -1579,9 +1526,8 @@ class Runtime:
                 }
             )
         counters = self.bus.counters.as_dict() | self._bus_link()
-        sim = None
-        if self.sim_robot is not None:
-            sim = {"true_position_mm": round(self.sim_robot.true_position_mm, 2)}
+        true_mm = self.injector.true_position_mm() if self.injector is not None else None
+        sim = {"true_position_mm": round(true_mm, 2)} if true_mm is not None else None
         return {
             "state": self.state.value,
             "reason": self._reason_with_bus(),
@@ -1654,6 +1600,7 @@ class Runtime:
             "overruns": self.stats.overruns,
             "bus_lost": self.bus_lost,
         }
-        if self.sim_robot is not None:
-            event["true_position_mm"] = round(self.sim_robot.true_position_mm, 2)
+        true_mm = self.injector.true_position_mm() if self.injector is not None else None
+        if true_mm is not None:
+            event["true_position_mm"] = round(true_mm, 2)
         return event

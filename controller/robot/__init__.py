@@ -1,2 +1,1 @@
-"""The robot as the daemon sees it: segments and calibration, health, odometry, the step
-executor."""
+"""The robot as the daemon sees it: segments, calibration, health, odometry, the step executor."""

@@ -6,15 +6,15 @@ that balances the friction forces, minus the weighted median of those body-frame
 each segment weighted by the friction it can hold. A gripping segment holds ``mu x N`` with the
 normal force ``N`` estimated from its servos' current (torque = (current - idle) / mA per N m,
 force = torque / (L cos(theta/2)), as in ``wormcore.kinematics.pressing_force_n``); any other
-segment
-only the rolling drag. The change between two readings is integrated in sub-steps of at most
-``substep_deg`` of any segment's angle, interpolating linearly, as the simulator does. Within a
-reading's interval a segment counts as gripping only where its interpolated angle is at or beyond
-its contact angle (learned from the measured angle whenever it grips; the nominal wall's at
-first), so a segment that touches the wall part way through a fast move anchors only from there.
+segment only the rolling drag. The change between two readings is integrated in sub-steps of at
+most ``substep_deg`` of any segment's angle, interpolating linearly, as the simulator does.
+Within a reading's interval a segment counts as gripping only where its interpolated angle is at
+or beyond its contact angle (learned from the measured angle whenever it grips; the nominal
+wall's at first), so a segment that touches the wall part way through a fast move anchors only
+from there. Distances are in mm, positive toward the target.
 
-Where it errs: it does not know the true wall, slip under a weak grip, or what happened between
-two readings (a 60 ms cycle sees ~40 deg of a fast move as one straight line).
+What it cannot know: the true wall, slip under a weak grip, or what happened between two
+readings (a fast move within one cycle is seen as one straight line).
 """
 
 from __future__ import annotations

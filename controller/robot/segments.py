@@ -1,18 +1,16 @@
-"""The robot as the controller sees it: segments of four servos, angles from servo positions,
-grip from motor currents.
+"""The robot as the controller sees it: segments of four servos, angles from their positions, grips.
 
 Each servo's position follows its segment's exterior angle theta through a sign and an offset
-from the config: ``position = sign * theta / 2 + offset`` (A joints +theta/2, C joints -theta/2,
-mirrored on the far side). The segment's measured angle is the mean of what its answering servos
-imply; a servo that did not answer this cycle keeps its last reading, marked stale.
+from the config, by the formula of ``wormcore.layout.JointCalibration``
+(``position = sign * theta / 2 + offset``; the default signs make A joints turn +theta/2 and C
+joints -theta/2, mirrored on the far side). The segment's measured angle is the mean of what its
+answering servos imply; a servo that did not answer this cycle keeps its last reading, marked
+stale.
 
 Gripping is sensed as the paper does, from current: a segment grips when the mean current of its
 servos has been above the grip threshold for ``confirm_cycles`` consecutive readings, and stops
 gripping when it falls below the (lower) release current: hysteresis, so a current hovering at
 the threshold does not flicker.
-
-The settings of both are here: :class:`RobotConfig` (the ``robot`` config section: segments,
-servo IDs, signs, calibration, geometry) and :class:`GripConfig` (the ``grip`` section).
 """
 
 from __future__ import annotations

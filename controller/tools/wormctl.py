@@ -44,10 +44,10 @@ without a target clears every fault. Fault injection exists only on the simulato
 one, or a ``wormsim --pty --control PATH`` named by ``sim.control_socket`` (``not_sim``
 otherwise; ``sim_unreachable`` when that socket does not answer).
 
-``watch`` is answered by the server itself (see :mod:`controller.daemon.server`): after its reply
-every
-telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at any time (exit
-0). With ``--json`` the telemetry lines are printed as received (not the watch reply itself).
+``watch`` is answered by the server itself (see :mod:`controller.daemon.server`): after its
+reply every telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at
+any time (exit 0). With ``--json`` the telemetry lines are printed as received (not the watch
+reply itself).
 
 The client side is reusable: :func:`request` (async) and :func:`request_sync` send one request
 and return the reply object; :class:`Connection` keeps one connection for several requests and
@@ -71,9 +71,9 @@ from pathlib import Path
 from typing import Any, Final, TextIO
 
 from controller.daemon.paths import client_socket_path
-from wormcore.wire import MAX_LINE_BYTES
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
 from wormcore.errors import WormdError
+from wormcore.wire import MAX_LINE_BYTES
 
 DEFAULT_TIMEOUT_S: Final = 5.0
 EXIT_OK: Final = 0
@@ -590,6 +590,7 @@ def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog="wormctl", description="Control and watch wormd, the crawling robot's daemon."
     )
+    parser.add_version()
     for target in (parser, common):
         target.add_argument(
             "--socket",

@@ -63,3 +63,31 @@ def test_the_wire_time_is_the_bytes_on_the_line() -> None:
     expected = ((8 + 26) * 24 + 80) * 10 / 115200 + 24 * 100e-6
     assert plan.wire_time_s(BusConfig(baud=115200)) == pytest.approx(expected, rel=1e-12)
     assert len(plan.servo_ids) == 24
+
+
+def test_the_fast_line_is_reported_beside_the_base_one() -> None:
+    base = figures()
+    fast = figures(cpu_s=4.4, wire_s=0.02, baud=460800, walked_mm=99.0)
+    out = bus.with_fast_line(base, fast)
+    assert out["wire_s_per_cycle_460800"] == 0.02
+    assert out["ratio_460800"] == pytest.approx(0.11)  # 2.2 ms of CPU per 20 ms of line
+    assert out["bus_ratio_460800"] == pytest.approx(0.035)  # 0.7 ms outside the simulator
+    # every other figure is the 115200 run's, under the keys it always had
+    assert {k: out[k] for k in base} == base
+    assert out["walked_mm"] == 321.0 and out["baud"] == 115200
+
+
+def test_the_fast_line_must_be_the_fast_one() -> None:
+    with pytest.raises(ValueError, match="baud"):
+        bus.with_fast_line(figures(), figures(baud=230400, wire_s=0.04))
+    with pytest.raises(ValueError, match="less wire time"):
+        bus.with_fast_line(figures(), figures(baud=460800))
+
+
+def test_the_fast_wire_time_is_about_a_quarter() -> None:
+    plan = bus.cycle_plan()
+    base = plan.wire_time_s(BusConfig(baud=bus.BASE_BAUD))
+    fast = plan.wire_time_s(BusConfig(baud=bus.FAST_BAUD))
+    bytes_on_line = (8 + 26) * 24 + 80
+    assert fast == pytest.approx(bytes_on_line * 10 / 460800 + 24 * 100e-6, rel=1e-12)
+    assert 0.25 < fast / base < 0.3  # the return delays do not shrink with the baud rate

@@ -11,8 +11,10 @@ from collections.abc import Callable
 
 import pytest
 
-from controller.bus.bus import Bus, BusConfig, ReadPlan
+from controller.bus import requests
+from controller.bus.bus import Bus, BusConfig, ReadOutcome, ReadPlan
 from wormcore import protocol as p
+from wormcore.errors import ProtocolError
 
 PRESENT = p.REPLY_BLOCKS[p.ReplySelect.PRESENT]
 
@@ -225,11 +227,11 @@ def test_long_packets_do_not_wait_for_replies_but_occupy_the_line():
 
 def test_read_plan_block_and_fields():
     block = ReadPlan(tuple(range(1, 25)))
-    assert block.request(1) == bytes.fromhex("FA AF 01 09 00 00 01 09")
+    assert block.request(1).packet == bytes.fromhex("FA AF 01 09 00 00 01 09")
     assert block.reply_bytes == 26
     assert block.goal_packet_bytes() == 80
     fields = ReadPlan((1, 2), fields=("present_position", "present_current"))
-    assert fields.request(1) == p.read_memory(1, 0x2A, 8)
+    assert fields.request(1).packet == p.read_memory(1, 0x2A, 8)
     assert fields.reply_bytes == 16
     config = BusConfig()
     # PROTOCOL.md: a status read is about 3.1 ms, a 24-servo goal packet about 6.9 ms.
@@ -251,3 +253,49 @@ def test_cycle_reports_failed_servos_and_reads_the_rest():
     assert all(result.readings[i] is not None for i in range(1, 9) if i != 7)
     assert bus.servo_counters(7).timeouts == 2
     assert bus.servo_counters(3).timeouts == 0
+
+
+def test_outcome_values_and_status_come_with_the_transaction():
+    line = ScriptedLine(lambda req: present_reply(req[2], flags=0x20) if req[2] != 9 else b"")
+    bus = Bus(line, BusConfig(retries=0, timeout_margin_s=0.0005))
+    plan = ReadPlan((3, 9))
+    good = run(bus.transact(plan.request(3)))
+    assert good.outcome is ReadOutcome.OK and good.ok and good.error is None
+    assert good.values == good.reply.fields()
+    assert good.status == p.ReplyFlag.TEMPERATURE_ALARM
+    silent = run(bus.transact(plan.request(9)))
+    assert silent.outcome is ReadOutcome.TIMEOUT and silent.outcome.silent
+    assert silent.values is None and silent.status == p.ReplyFlag.NONE
+
+
+def test_kinds_of_packet_error_are_told_apart():
+    bad = bytearray(PRESENT[1])
+    bad[10:12] = (5000).to_bytes(2, "little")
+    answers = {
+        1: present_reply(9),  # another servo
+        2: p.reply(2, PRESENT[0], bytes(bad)),  # implausible
+        3: p.reply(3, 0x2A, b"\x00\x00") + bytes(24),  # other memory, then the line is done
+    }
+    line = ScriptedLine(lambda req: answers[req[2]])
+    bus = Bus(line, BusConfig(retries=0, timeout_margin_s=0.0005))
+    outcomes = [run(bus.transact(requests.read_block(i, p.ReplySelect.PRESENT))) for i in answers]
+    assert [r.outcome for r in outcomes] == [
+        ReadOutcome.MISMATCH,
+        ReadOutcome.IMPLAUSIBLE,
+        ReadOutcome.MISMATCH,
+    ]
+    assert [r.error for r in outcomes] == ["packet"] * 3
+
+
+def test_bytes_and_typed_requests_go_the_same_way():
+    line = ScriptedLine(lambda req: b"" if req[2] == 0 else present_reply(req[2]))
+    bus = Bus(line)
+    typed = run(bus.transact(requests.read_block(2, p.ReplySelect.PRESENT)))
+    raw = run(bus.transact(p.read_block(2, p.ReplySelect.PRESENT)))
+    assert typed == raw
+    assert line.written == [p.read_block(2, p.ReplySelect.PRESENT)] * 2
+    goals = run(bus.transact(requests.goal_positions({1: 10.0})))
+    assert goals.ok and goals.servo_id == 0
+    with pytest.raises(ProtocolError, match="use transact"):
+        run(bus.send(requests.read_block(2, p.ReplySelect.PRESENT)))
+    assert bus.servo_counters(2).requests == 2

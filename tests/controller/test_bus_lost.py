@@ -35,7 +35,6 @@ from controller.daemon import main as daemon
 from controller.daemon.config import HealthConfig, config_from_mapping, load_config
 from controller.daemon.runtime import Runtime, RuntimeSettings, State
 from controller.daemon.sdnotify import Notifier
-from wormcore.wire import CommandError
 from controller.robot.health import MISS, OK, HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
 from controller.tools.wormctl import (
@@ -46,6 +45,7 @@ from controller.tools.wormctl import (
     wait_for_daemon,
 )
 from sim import protocol_sim
+from sim.backend import LocalFaultInjector
 from sim.faults import Fault, FaultKind
 from sim.protocol_sim import parse_url, register_robot, unregister
 from sim.robot import SimRobot
@@ -53,6 +53,7 @@ from wormcore import protocol as p
 from wormcore.errors import BusLostError, ConfigError, TransportError
 from wormcore.params import Course, RobotParams, ServoSpec
 from wormcore.protocol import TorqueMode
+from wormcore.wire import CommandError
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -128,7 +129,7 @@ async def runtime_on(
         config.bus.bus_config(),
         reopen=lambda: SerialTransport.open(config.bus.port, options),
     )
-    runtime = Runtime(RuntimeSettings.from_config(config), bus_, sim_robot=robot)
+    runtime = Runtime(RuntimeSettings.from_config(config), bus_, injector=LocalFaultInjector(robot))
     await runtime.start()
     task = asyncio.create_task(runtime.run())
     try:

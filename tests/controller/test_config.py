@@ -21,6 +21,7 @@ from controller.daemon.config import (
     SIM_PORT,
     Config,
     GripConfig,
+    HealthConfig,
     LoopConfig,
     RobotConfig,
     ServoCalibration,
@@ -33,7 +34,8 @@ from controller.daemon.config import (
     sim_url,
     with_overrides,
 )
-from sim.protocol_sim import parse_url
+from controller.robot import health, segments
+from sim.protocol_sim import DEFAULT_NAME, parse_url
 from wormcore.errors import ConfigError
 from wormcore.params import Course, Geometry
 
@@ -676,3 +678,60 @@ def test_the_simulators_control_socket_is_for_a_separate_simulator_only() -> Non
     for bad in ("", 3):
         with pytest.raises(ConfigError, match=r"config key sim\.control_socket: expected a non-"):
             config_from_mapping({"bus": {"port": "/dev/pts/7"}, "sim": {"control_socket": bad}})
+
+
+# ---------------------------------------------------------------------------------------------
+# Sections owned by the components
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        (
+            "health:\n  dead_missed: 3\n",
+            ":2: unknown key health.dead_missed (did you mean health.dead_missed_cycles?)",
+        ),
+        (
+            "grip:\n  zzz: 1\n",
+            ":2: unknown key grip.zzz (known keys of grip: current_threshold_ma,",
+        ),
+        (
+            "robot:\n  calibration:\n    3: {ofset_deg: 1}\n",
+            ":3: unknown key robot.calibration.3.ofset_deg (did you mean "
+            "robot.calibration.3.offset_deg?)",
+        ),
+        (
+            "health:\n  window_cycles: 1\n",
+            ":2: config key health.window_cycles: expected an integer >= 2, got 1",
+        ),
+        (
+            "grip:\n  release_current_ma: 300\n",
+            ":2: config key grip.release_current_ma: must be below grip.current_threshold_ma",
+        ),
+    ],
+)
+def test_a_component_owned_section_is_named_by_its_full_key_path(
+    tmp_path: Path, text: str, expected: str
+) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as excinfo:
+        load_config(path)
+    assert one_line_error(excinfo).startswith(f"{path}{expected}")
+
+
+def test_each_section_type_is_its_owners() -> None:
+    assert GripConfig is segments.GripConfig and RobotConfig is segments.RobotConfig
+    assert ServoCalibration is segments.ServoCalibration
+    assert HealthConfig is health.HealthConfig
+    assert Config().health == health.HealthConfig() and Config().grip == segments.GripConfig()
+
+
+def test_a_sim_url_without_a_name_opens_the_simulators_default_robot() -> None:
+    config = config_from_mapping({"bus": {"port": "sim://"}})
+    assert parse_url(sim_url(config)).name == DEFAULT_NAME == parse_url("sim://").name
+    assert sim_url(config).startswith(f"sim://{DEFAULT_NAME}?segments=6&")
+
+
+def test_a_huge_integer_is_a_config_error_not_a_crash() -> None:
+    with pytest.raises(ConfigError, match=r"robot\.segments"):
+        config_from_mapping({"robot": {"segments": 10**400}})

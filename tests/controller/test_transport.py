@@ -8,6 +8,7 @@ import os
 import tty
 
 import pytest
+import serial
 import structlog
 
 from controller.bus.transport import SerialOptions, SerialTransport, open_serial
@@ -67,6 +68,29 @@ def test_rs485_and_low_latency_refusals_are_tolerated(pty_pair):
 def test_open_missing_device_says_what_to_check():
     with pytest.raises(TransportError, match="dialout"):
         open_serial("/dev/does-not-exist-wormd")
+
+
+def test_a_backends_opener_opens_the_port_and_its_failures_say_what_to_check(pty_pair):
+    _master, path = pty_pair
+    opened: list[str] = []
+
+    def opener() -> serial.SerialBase:
+        opened.append(path)
+        return serial.serial_for_url(path, baudrate=115200, timeout=0)
+
+    transport = SerialTransport.open("scheme://robot", SerialOptions(), opener)
+    try:
+        assert opened == [path] and transport.name == "scheme://robot" and transport.uses_fd
+    finally:
+        transport.close()
+
+    def refusing() -> serial.SerialBase:
+        raise serial.SerialException("no robot named 'robot'")
+
+    with pytest.raises(
+        TransportError, match=r"^cannot open serial port 'scheme://robot' at 115200"
+    ):
+        open_serial("scheme://robot", None, refusing)
 
 
 def test_port_without_fileno_uses_a_thread_and_never_blocks_the_loop():

@@ -241,9 +241,7 @@ class GaitConfig(Section):
     )
     step_timeout_s: float = field(
         default=2.0,
-        metadata=spec(
-            "longest a step may take before it counts as failed", low=0.0, low_open=True
-        ),
+        metadata=spec("longest a step may take before it counts as failed", low=0.0, low_open=True),
     )
     arrive_tolerance_deg: float = field(
         default=2.0,
@@ -279,9 +277,7 @@ class RelearnConfig(Section):
     )
     trials: int | None = field(
         default=None,
-        metadata=spec(
-            "trials of a relearning run; null: by the number of working segments", low=1
-        ),
+        metadata=spec("trials of a relearning run; null: by the number of working segments", low=1),
     )
     steps: int | None = field(
         default=None,
