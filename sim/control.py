@@ -12,8 +12,9 @@ next goal packet. In lockstep (``wormsim --lockstep``, ``loop.clock: lockstep``)
 clock moves only at goal packets, so the fault takes effect at exactly the simulated time the
 step began, on any machine. The same socket serves ``wormctl fault`` against a ``wormsim --pty``.
 
-The protocol is the daemon's socket protocol in small: a Unix stream socket, one JSON object per
-line (at most :data:`MAX_LINE_BYTES` bytes), each request answered by one line, in order::
+The protocol is the daemon's socket protocol in small (the line format, the reply shapes, the
+error codes and the line limit are :mod:`wormcore.wire`'s): a Unix stream socket, one JSON
+object per line, each request answered by one line, in order::
 
     {"id": 1, "cmd": "inject", "fault": {"kind": "stuck", "servo": 10, "duration_s": 5}}
     {"id": 1, "ok": true, "result": {"injected": "stuck on servo 10 for 5 s", "at_s": 12.3}}
@@ -54,21 +55,18 @@ from typing import Any, Final
 from sim.faults import fault_from_dict
 from sim.robot import SimRobot
 from wormcore.errors import ConfigError, WormdError
+from wormcore.wire import (
+    MAX_LINE_BYTES,
+    CommandError,
+    ErrorCode,
+    encode_line,
+    error_reply,
+    ok_reply,
+)
 
-#: The longest request line (not counting the newline), as on the daemon's socket.
-MAX_LINE_BYTES: Final = 65536
 #: How long the daemon waits for the simulator's reply.
 DEFAULT_TIMEOUT_S: Final = 2.0
 _CLEAR_KEYS = ("id", "cmd", "servo", "segment", "line")
-
-
-class RequestError(Exception):
-    """A request the simulator cannot act on: an ``ok: false`` reply with this code."""
-
-    def __init__(self, code: str, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
 
 
 class SimControlError(WormdError):
@@ -87,8 +85,8 @@ class SimControlRefusedError(SimControlError):
 def _check_keys(request: Mapping[str, Any], allowed: tuple[str, ...]) -> None:
     for key in request:
         if key not in allowed:
-            raise RequestError(
-                "bad_request",
+            raise CommandError(
+                ErrorCode.BAD_REQUEST,
                 f"unknown key {key!r} for {request['cmd']!r} (keys: {', '.join(allowed)})",
             )
 
@@ -96,15 +94,15 @@ def _check_keys(request: Mapping[str, Any], allowed: tuple[str, ...]) -> None:
 def _target(request: Mapping[str, Any], key: str) -> int | None:
     value = request.get(key)
     if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-        raise RequestError("bad_request", f"{key}: expected an integer, got {value!r}")
+        raise CommandError(ErrorCode.BAD_REQUEST, f"{key}: expected an integer, got {value!r}")
     return value
 
 
 def handle_request(robot: SimRobot, request: object) -> dict[str, Any]:
-    """Act on one decoded request; its result, or a :class:`RequestError`."""
+    """Act on one decoded request; its result, or a :class:`~wormcore.wire.CommandError`."""
     if not isinstance(request, dict):
-        raise RequestError(
-            "bad_request",
+        raise CommandError(
+            ErrorCode.BAD_REQUEST,
             'a request is a JSON object such as {"cmd": "inject", "fault": {"kind": "dead", '
             f'"servo": 3}}}}, got {json.dumps(request)[:80]}',
         )
@@ -115,20 +113,20 @@ def handle_request(robot: SimRobot, request: object) -> dict[str, Any]:
             fault = fault_from_dict(request.get("fault"), "fault")
             onset_s = robot.inject(fault)
         except ConfigError as exc:
-            raise RequestError("bad_fault", str(exc)) from None
+            raise CommandError(ErrorCode.BAD_FAULT, str(exc)) from None
         except ValueError as exc:  # a servo or segment this robot does not have
-            raise RequestError("bad_fault", f"fault: {exc}") from None
+            raise CommandError(ErrorCode.BAD_FAULT, f"fault: {exc}") from None
         return {"injected": fault.describe(), "at_s": onset_s}
     if cmd == "clear":
         _check_keys(request, _CLEAR_KEYS)
         servo, segment = _target(request, "servo"), _target(request, "segment")
         line = request.get("line", False)
         if not isinstance(line, bool):
-            raise RequestError("bad_request", f"line: expected true or false, got {line!r}")
+            raise CommandError(ErrorCode.BAD_REQUEST, f"line: expected true or false, got {line!r}")
         try:
             return {"cleared": robot.clear(servo_id=servo, segment=segment, line=line)}
         except ValueError as exc:
-            raise RequestError("bad_request", str(exc)) from None
+            raise CommandError(ErrorCode.BAD_REQUEST, str(exc)) from None
     if cmd == "faults":
         _check_keys(request, ("id", "cmd"))
         robot.advance_to(robot.clock.now())  # what the next packet would see (timed clears)
@@ -137,8 +135,8 @@ def handle_request(robot: SimRobot, request: object) -> dict[str, Any]:
             "active": [f.to_dict() for f in robot.active_faults()],
             "pending": [f.to_dict() for f in robot.pending_faults()],
         }
-    raise RequestError(
-        "unknown_command", f"unknown command {cmd!r} (commands: inject, clear, faults)"
+    raise CommandError(
+        ErrorCode.UNKNOWN_COMMAND, f"unknown command {cmd!r} (commands: inject, clear, faults)"
     )
 
 
@@ -147,16 +145,12 @@ def reply_to_line(robot: SimRobot, line: bytes) -> dict[str, Any]:
     try:
         request = json.loads(line)
     except (ValueError, UnicodeDecodeError) as exc:
-        return _error(None, "bad_request", f"not JSON: {exc}")
+        return error_reply(None, ErrorCode.BAD_REQUEST, f"not JSON: {exc}")
     ident = request.get("id") if isinstance(request, dict) else None
     try:
-        return {"id": ident, "ok": True, "result": handle_request(robot, request)}
-    except RequestError as exc:
-        return _error(ident, exc.code, exc.message)
-
-
-def _error(ident: object, code: str, message: str) -> dict[str, Any]:
-    return {"id": ident, "ok": False, "error": {"code": code, "message": " ".join(message.split())}}
+        return ok_reply(ident, handle_request(robot, request))
+    except CommandError as exc:
+        return error_reply(ident, exc.code, exc.message)
 
 
 class _Connection:
@@ -226,12 +220,12 @@ class SimControlServer:
                 return
         if len(connection.buffer) > MAX_LINE_BYTES:
             message = f"request line longer than {MAX_LINE_BYTES} bytes; closing the connection"
-            self._send(fd, _error(None, "bad_request", message))
+            self._send(fd, error_reply(None, ErrorCode.BAD_REQUEST, message))
             self._drop(fd)
 
     def _send(self, fd: int, reply: dict[str, Any]) -> bool:
         """Write one reply line; a client that does not read its replies is dropped."""
-        data = (json.dumps(reply) + "\n").encode()
+        data = encode_line(reply)
         try:
             sent = self._connections[fd].sock.send(data)
         except OSError:
@@ -295,7 +289,7 @@ class SimControlClient:
         async with self._lock:
             self._next_id += 1
             ident = self._next_id
-            line = json.dumps({"id": ident, "cmd": cmd, **fields}).encode() + b"\n"
+            line = encode_line({"id": ident, "cmd": cmd, **fields})
             try:
                 async with asyncio.timeout(self.timeout_s):
                     reader, writer = await self._connection()

@@ -45,13 +45,12 @@ from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime, RuntimeSettings
 from controller.daemon.sdnotify import Notifier
 from controller.daemon.server import ControlServer
-from wormcore.cliutil import EXIT_USAGE, OneLineParser
+from wormcore.cliutil import EXIT_USAGE, VERSION, OneLineParser
 from wormcore.errors import ConfigError, WormdError
 from wormcore.wire import CommandError
 
 log = structlog.get_logger("wormd")
 
-VERSION = "0.1.0"
 EXIT_FAILURE = 1
 
 
@@ -65,7 +64,7 @@ def parse_args(argv: list[str] | None) -> Any:
     where.add_argument("--port", metavar="DEVICE", help="serial device of the RS485 adapter")
     parser.add_argument("--socket", metavar="PATH", help="the command socket's path")
     parser.add_argument("--state-dir", metavar="DIR", help="where learned gaits are kept")
-    parser.add_argument("--version", action="version", version=f"wormd {VERSION}")
+    parser.add_version()
     return parser.parse_args(argv)
 
 

@@ -20,7 +20,6 @@ import serial
 
 from sim.clock import ManualClock
 from sim.control import (
-    MAX_LINE_BYTES,
     SimControlClient,
     SimControlError,
     SimControlRefusedError,
@@ -31,6 +30,7 @@ from sim.robot import SimRobot
 from tests.processes import wormsim_command
 from wormcore import protocol as p
 from wormcore.params import RobotParams
+from wormcore.wire import MAX_LINE_BYTES
 
 # ---------------------------------------------------------------------------------------------
 # The requests, on a robot in this process
