@@ -181,8 +181,11 @@ class SimRobot:
         self._segments = tuple(
             tuple(range(k * SERVOS_PER_SEGMENT, (k + 1) * SERVOS_PER_SEGMENT)) for k in range(n)
         )
-        self._signs = tuple(c.sign for c in self.calibration) * n
-        self._offsets = tuple(c.offset_deg for c in self.calibration) * n
+        # JointCalibration's sign and offset per servo index: the tick loop below applies its
+        # formula inline (position = sign * theta / 2 + offset), as the sub-steps are hot
+        self._calibrations = tuple(self.calibration) * n
+        self._signs = tuple(c.sign for c in self._calibrations)
+        self._offsets = tuple(c.offset_deg for c in self._calibrations)
         self.servos: tuple[SimServo, ...] = tuple(
             SimServo(
                 sid,
@@ -249,7 +252,7 @@ class SimRobot:
             self._by_id.setdefault(servo.servo_id, []).append(servo)
 
     def _servo_position(self, index: int, segment_angle_deg: float) -> float:
-        return self._signs[index] * segment_angle_deg * 0.5 + self._offsets[index]
+        return self._calibrations[index].servo_deg(segment_angle_deg)
 
     # ----------------------------------------------------------------------------------------
     # Ground truth (read only)

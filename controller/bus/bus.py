@@ -16,6 +16,13 @@ re-plugged adapter gets its device node back) and refuses every call with ``BusL
 A control cycle (:meth:`Bus.cycle`) is one long packet with every goal position followed by one
 read per servo, per a :class:`ReadPlan`: the whole present block (Flags 0x09) or just the registers
 the loop needs (Flags 0x0F, one contiguous span).
+
+The parts: a request is encoded once, with the answer it asks for (:mod:`controller.bus.requests`;
+a read plan holds one per servo); the judging of the bytes that come back is a pure, sans-IO
+:class:`~controller.bus.exchange.Exchange`, one per attempt; this module owns the line (the lock,
+the line's clock and the computed deadlines, echo of long packets, retries, counters, warnings)
+and drives the exchange with :meth:`Transport.read`. A transaction's :class:`ReadOutcome` says how
+it ended, for the caller (health) to take as it is.
 """
 
 from __future__ import annotations

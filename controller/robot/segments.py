@@ -22,7 +22,13 @@ from functools import cached_property
 from typing import Final
 
 from wormcore import protocol as proto
-from wormcore.layout import DEFAULT_SIGNS, SERVO_SLOTS, SERVOS_PER_SEGMENT, default_servo_ids
+from wormcore.layout import (
+    DEFAULT_SIGNS,
+    SERVO_SLOTS,
+    SERVOS_PER_SEGMENT,
+    JointCalibration,
+    default_servo_ids,
+)
 from wormcore.params import Geometry
 from wormcore.settings import KeyPathError, Section, dotted, show, spec
 
@@ -262,6 +268,8 @@ class ServoMap:
     ids: tuple[tuple[int, ...], ...]
     signs: Mapping[int, int]
     offsets_deg: Mapping[int, float]
+    #: Each servo's calibration (``wormcore.layout.JointCalibration``), from signs and offsets.
+    calibration: Mapping[int, JointCalibration] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         flat = [servo_id for segment in self.ids for servo_id in segment]
@@ -270,6 +278,11 @@ class ServoMap:
         for servo_id in flat:
             if self.signs.get(servo_id) not in (1, -1):
                 raise ValueError(f"servo {servo_id} needs a sign of +1 or -1")
+        calibration = {
+            sid: JointCalibration(self.signs[sid], float(self.offsets_deg.get(sid, 0.0)))
+            for sid in flat
+        }
+        object.__setattr__(self, "calibration", calibration)
 
     @classmethod
     def default(cls, n_segments: int) -> ServoMap:
@@ -311,11 +324,12 @@ class ServoMap:
         raise KeyError(f"servo {servo_id} is not in any segment")
 
     def servo_goal_deg(self, servo_id: int, angle_deg: float) -> float:
-        return self.signs[servo_id] * angle_deg * 0.5 + self.offsets_deg[servo_id]
+        """The goal position of a servo for its segment's angle."""
+        return self.calibration[servo_id].servo_deg(angle_deg)
 
     def servo_angle_deg(self, servo_id: int, position_deg: float) -> float:
         """The segment angle that a servo's position implies."""
-        return 2.0 * self.signs[servo_id] * (position_deg - self.offsets_deg[servo_id])
+        return self.calibration[servo_id].segment_deg(position_deg)
 
     def goals_deg(
         self, angles_deg: Sequence[float], segments: Sequence[int] | None = None
