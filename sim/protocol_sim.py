@@ -376,9 +376,7 @@ class Serial(SerialBase):
     @property
     def in_waiting(self) -> int:
         self._check_open()
-        buf = bytearray(4)
-        fcntl.ioctl(self._rx_r, termios.FIONREAD, buf)
-        return int.from_bytes(buf, "little")
+        return _unread(self._rx_r)
 
     @property
     def out_waiting(self) -> int:
@@ -410,6 +408,14 @@ class Serial(SerialBase):
         if size <= 0:
             return b""
         timeout = self.timeout
+        if timeout == 0:
+            # Non-blocking (how the bus reads): what is waiting now, in one read - a pipe's read
+            # returns all it holds up to ``size``, so a second one could only find bytes that
+            # arrived in between.
+            try:
+                return os.read(self._rx_r, size)
+            except BlockingIOError:
+                return b""
         deadline = None if timeout is None else time.monotonic() + timeout
         out = bytearray()
         while len(out) < size:
@@ -443,7 +449,11 @@ class Serial(SerialBase):
     def reset_input_buffer(self) -> None:
         """Discard the bytes waiting to be read (bytes still on their way arrive later)."""
         self._check_open()
-        self._drain(self._rx_r)
+        fd = self._rx_r
+        waiting = _unread(fd)
+        while waiting:  # (what the pipe holds, without an empty read that raises)
+            os.read(fd, waiting)
+            waiting = _unread(fd)
 
     def reset_output_buffer(self) -> None:
         """Nothing is ever waiting to go out: every write is acted on at once."""
@@ -460,6 +470,13 @@ class Serial(SerialBase):
                     return
             except BlockingIOError:
                 return
+
+
+def _unread(fd: int) -> int:
+    """How many bytes the pipe ``fd`` holds (FIONREAD, as ``in_waiting`` is on a tty)."""
+    buf = bytearray(4)
+    fcntl.ioctl(fd, termios.FIONREAD, buf)
+    return int.from_bytes(buf, "little")
 
 
 install()

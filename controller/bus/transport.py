@@ -145,16 +145,25 @@ class SerialTransport:
 
     async def write(self, data: bytes) -> None:
         self._check_open()
-        view = memoryview(data)
+        if not data:
+            return
+        # The whole packet first, as it is (a port usually takes all of it at once); a
+        # memoryview of the rest only when the OS took part of it.
+        try:
+            sent = self._port.write(data)
+        except (serial.SerialException, OSError) as exc:
+            raise TransportError(f"write to {self.name} failed: {exc}") from exc
+        if sent is None or sent >= len(data):
+            return
+        view = memoryview(data)[sent:]
         while view:
+            await self._wait_writable()
             try:
                 sent = self._port.write(view)
             except (serial.SerialException, OSError) as exc:
                 raise TransportError(f"write to {self.name} failed: {exc}") from exc
             sent = len(view) if sent is None else sent
             view = view[sent:]
-            if view:
-                await self._wait_writable()
 
     async def _wait_writable(self) -> None:
         loop = asyncio.get_running_loop()
@@ -175,15 +184,17 @@ class SerialTransport:
 
     async def read(self, max_bytes: int, deadline: float) -> bytes:
         self._check_open()
-        loop = asyncio.get_running_loop()
-        while True:
+        fd = self._fd
+        if fd is not None:
+            # What has arrived already (the usual case once a reply is due): no loop needed.
             data = self._read_now(max_bytes)
             if data:
                 return data
-            remaining = deadline - loop.time()
-            if remaining <= 0:
+        loop = asyncio.get_running_loop()
+        while True:
+            if deadline - loop.time() <= 0:
                 return b""
-            if self._fd is None:
+            if fd is None:
                 data = await loop.run_in_executor(None, self._read_blocking, max_bytes)
                 if data:
                     return data
@@ -194,21 +205,24 @@ class SerialTransport:
                 if not fut.done():
                     fut.set_result(None)
 
-            loop.add_reader(self._fd, wake)
+            loop.add_reader(fd, wake)
             timer = loop.call_at(deadline, wake)
             try:
                 await ready
             finally:
-                loop.remove_reader(self._fd)
+                loop.remove_reader(fd)
                 timer.cancel()
+            data = self._read_now(max_bytes)
+            if data:
+                return data
 
     def _read_now(self, max_bytes: int) -> bytes:
-        if self._fd is None:
-            return b""
+        """A non-blocking read of a port with a descriptor (``timeout=0``)."""
         try:
-            return bytes(self._port.read(max_bytes))
+            data = self._port.read(max_bytes)
         except (serial.SerialException, OSError) as exc:
             raise TransportError(f"read from {self.name} failed: {exc}") from exc
+        return data if type(data) is bytes else bytes(data)
 
     def _read_blocking(self, max_bytes: int) -> bytes:
         try:
@@ -218,12 +232,16 @@ class SerialTransport:
 
     def discard_input(self) -> int:
         self._check_open()
+        port = self._port
         dropped = 0
         try:
-            waiting = int(getattr(self._port, "in_waiting", 0))
+            waiting = int(getattr(port, "in_waiting", 0))
             if waiting:
-                dropped = len(self._port.read(waiting)) if self._fd is not None else waiting
-            reset = getattr(self._port, "reset_input_buffer", None)
+                dropped = len(port.read(waiting)) if self._fd is not None else waiting
+            # Always, even with nothing counted: on a real tty tcflush also drops what the
+            # driver has received but not yet handed to the line discipline, which
+            # ``in_waiting`` does not count.
+            reset = getattr(port, "reset_input_buffer", None)
             if reset is not None:
                 reset()
         except (serial.SerialException, OSError, termios.error) as exc:  # tcflush: termios.error

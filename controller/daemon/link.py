@@ -203,7 +203,9 @@ class BusLink:
             torque=torque,
         )
         if self._notifier is not None:
-            self._notifier.status(f"bus restored after {lost_for_s:.1f} s; {self._host.state.value}")
+            self._notifier.status(
+                f"bus restored after {lost_for_s:.1f} s; {self._host.state.value}"
+            )
         return True
 
     # ------------------------------------------------------------------------- commands

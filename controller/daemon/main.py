@@ -42,7 +42,7 @@ from controller.bus.transport import Opener, SerialOptions, SerialTransport
 from controller.daemon.config import Config, backend_context, load_config, with_overrides
 from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
-from controller.daemon.runtime import Runtime, RuntimeSettings
+from controller.daemon.runtime import Runtime
 from controller.daemon.sdnotify import Notifier
 from controller.daemon.server import ControlServer
 from wormcore.cliutil import EXIT_USAGE, VERSION, OneLineParser
@@ -126,7 +126,7 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             reopen=lambda: SerialTransport.open(port, options, opener),  # after a loss, in a thread
         )
         runtime = Runtime(
-            RuntimeSettings.from_config(config),
+            config,
             bus,
             notifier=notifier,
             publish=server.publish,

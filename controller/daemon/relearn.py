@@ -46,6 +46,7 @@ log = structlog.get_logger(LOGGER)
 #: Lockstep only: a relearning run takes this long on the shared clock, whatever its wall time.
 LOCKSTEP_LEARN_S = 3.0
 
+
 def relearned(job: LearnJob) -> tuple[str, dict[str, Any]]:
     """What a finished relearning run kept (``learned``: its own gait; ``reference``: a
     reference gait it found faster in the model) and its figures, for the resume record: the

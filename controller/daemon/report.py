@@ -134,9 +134,7 @@ class Report:
             }
             for seg in self._segments
         ]
-        counters = self._bus.counters.as_dict() | self._link.as_dict(
-            snap.now_s, snap.since_start_s
-        )
+        counters = self._bus.counters.as_dict() | self._link.as_dict(snap.now_s, snap.since_start_s)
         true_mm = self._faults.true_position_mm()
         sim = {"true_position_mm": round(true_mm, 2)} if true_mm is not None else None
         relearn = self._relearn

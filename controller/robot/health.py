@@ -41,6 +41,7 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from controller.bus.exchange import ReadOutcome
 from controller.robot.segments import Segment, ServoMap
 from wormcore.params import ServoSpec
 from wormcore.protocol import ReplyFlag
@@ -49,8 +50,6 @@ from wormcore.settings import Section, spec
 #: Cycles a pressing segment's goal and angle must have stood still before its current is
 #: judged against what the press explains (the servos' setpoints slew; the current follows).
 SETTLED_CYCLES = 2
-#: What a read can end in.
-OK, MISS, CORRUPT = "ok", "miss", "corrupt"
 SUSPECT_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.BAD_PACKET
 
 
@@ -185,7 +184,7 @@ class HealthMonitor:
         }
         self._segment = [_SegmentEvidence() for _ in servo_map.ids]
         self.failures: dict[int, Failure] = {}
-        self._reads: list[tuple[int, str, int]] = []  # this cycle's, judged in end_cycle
+        self._reads: list[tuple[int, ReadOutcome, int]] = []  # this cycle's, judged in end_cycle
         self.cycle = 0
         self.step = 0
         self.now_s = 0.0
@@ -216,8 +215,10 @@ class HealthMonitor:
 
     # ------------------------------------------------------------------------- evidence
 
-    def observe_read(self, servo_id: int, outcome: str, flags: int = 0) -> None:
-        """One read of one servo this cycle: OK, MISS (timeout) or CORRUPT (the line).
+    def observe_read(self, servo_id: int, outcome: ReadOutcome, flags: int = 0) -> None:
+        """One read of one servo this cycle, as the bus's transaction ended: OK, a miss (TIMEOUT:
+        nothing came back), or any other failure, which is the line's corruption, not the
+        servo's (a reply cut short, a bad checksum, a wrong or implausible packet, a NACK).
 
         It counts when :meth:`end_cycle` judges the cycle (unless :meth:`discard_cycle` first).
         """
@@ -238,11 +239,11 @@ class HealthMonitor:
             seg_ev.settled_load_ma.clear()
             seg_ev.settled = 0
 
-    def _apply_read(self, servo_id: int, outcome: str, flags: int) -> None:
+    def _apply_read(self, servo_id: int, outcome: ReadOutcome, flags: int) -> None:
         evidence = self._servo[servo_id]
-        if outcome == CORRUPT:
+        missed = outcome.silent
+        if not missed and not outcome.ok:  # corrupt: the line's fault, not the servo's
             return
-        missed = outcome == MISS
         evidence.window.append(missed)
         evidence.missed_in_row = evidence.missed_in_row + 1 if missed else 0
         if not missed:

@@ -29,13 +29,13 @@ import pytest
 import structlog
 from serial.serialutil import SerialException
 
-from controller.bus.bus import Bus, BusConfig, ReadPlan
+from controller.bus.bus import Bus, BusConfig, ReadOutcome, ReadPlan
 from controller.bus.transport import SerialOptions, SerialTransport
 from controller.daemon import main as daemon
 from controller.daemon.config import HealthConfig, config_from_mapping, load_config
-from controller.daemon.runtime import Runtime, RuntimeSettings, State
+from controller.daemon.runtime import Runtime, State
 from controller.daemon.sdnotify import Notifier
-from controller.robot.health import MISS, OK, HealthMonitor
+from controller.robot.health import HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
 from controller.tools.wormctl import (
     format_event,
@@ -129,7 +129,7 @@ async def runtime_on(
         config.bus.bus_config(),
         reopen=lambda: SerialTransport.open(config.bus.port, options),
     )
-    runtime = Runtime(RuntimeSettings.from_config(config), bus_, injector=LocalFaultInjector(robot))
+    runtime = Runtime(config, bus_, injector=LocalFaultInjector(robot))
     await runtime.start()
     task = asyncio.create_task(runtime.run())
     try:
@@ -284,18 +284,18 @@ def test_reads_of_a_cycle_cut_short_by_the_loss_are_not_counted() -> None:
     segments = make_segments(servo_map, 250.0, 180.0, 1)
     monitor = HealthMonitor(servo_map, HealthConfig(dead_missed_cycles=4), 110.0, ServoSpec())
 
-    def cycle(outcome: str, judge: bool = True) -> list[Any]:
+    def cycle(outcome: ReadOutcome, judge: bool = True) -> list[Any]:
         for sid in servo_map.all_ids:
-            monitor.observe_read(sid, outcome if sid == 1 else OK)
+            monitor.observe_read(sid, outcome if sid == 1 else ReadOutcome.OK)
         if not judge:
             return []
         return monitor.end_cycle(segments, [0.0] * 3, [False] * 3, 0.0)
 
-    assert cycle(MISS) == [] and cycle(MISS) == []
-    cycle(MISS, judge=False)  # the bus was lost part way through this cycle
+    assert cycle(ReadOutcome.TIMEOUT) == [] and cycle(ReadOutcome.TIMEOUT) == []
+    cycle(ReadOutcome.TIMEOUT, judge=False)  # the bus was lost part way through this cycle
     monitor.discard_cycle()
-    assert cycle(MISS) == []  # the third real miss, not the fourth
-    (failure,) = cycle(MISS)  # and the fourth fails it
+    assert cycle(ReadOutcome.TIMEOUT) == []  # the third real miss, not the fourth
+    (failure,) = cycle(ReadOutcome.TIMEOUT)  # and the fourth fails it
     assert failure.kind == "no_reply" and failure.segment == 0
 
 
@@ -512,7 +512,7 @@ async def test_a_line_on_which_no_servo_answers_is_a_lost_bus_not_six_failures(s
         robot.inject(Fault(kind=FaultKind.LINE_DROP, value=1.0))
         await until(lambda: runtime.bus_lost, 2.0)
         # lost after dead_missed_cycles silent cycles (a cycle or two more on a busy machine)
-        assert runtime.stats.cycles - cycles <= runtime.settings.health.dead_missed_cycles + 2
+        assert runtime.stats.cycles - cycles <= runtime.config.health.dead_missed_cycles + 2
         status = runtime.status()
         assert "no servo has answered for 3 cycles" in status["bus"]["lost_error"]
         assert "line is cut" in status["reason"]
@@ -680,17 +680,11 @@ def test_format_status_shows_the_bus_line_only_while_lost() -> None:
 # The config keys
 
 
-def test_the_new_keys_have_sane_defaults_and_take_valid_values(tmp_path) -> None:
+def test_the_new_keys_have_sane_defaults_and_take_valid_values() -> None:
     default = config_from_mapping({})
     assert default.bus.reconnect_interval_s == 1.0 and default.bus.lost_exit_s == 0.0
     config = config_from_mapping({"bus": {"reconnect_interval_s": 0.5, "lost_exit_s": 30}})
-    settings = RuntimeSettings.from_config(
-        config_from_mapping(
-            {"bus": {"reconnect_interval_s": 0.5, "lost_exit_s": 30}, "state_dir": str(tmp_path)}
-        )
-    )
     assert (config.bus.reconnect_interval_s, config.bus.lost_exit_s) == (0.5, 30.0)
-    assert (settings.reconnect_interval_s, settings.lost_exit_s) == (0.5, 30.0)
 
 
 @pytest.mark.parametrize(

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from controller.bus.bus import ReadOutcome
 from controller.daemon.config import HealthConfig
-from controller.robot.health import CORRUPT, MISS, OK, HealthMonitor
+from controller.robot.health import HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
 from wormcore.params import ServoSpec
 
@@ -22,7 +23,7 @@ class Robot:
         self.angles = [40.0, 40.0, 40.0]
         self.currents = dict.fromkeys(self.map.all_ids, 150.0)
         self.positions: dict[int, float] = {}
-        self.outcomes = dict.fromkeys(self.map.all_ids, OK)
+        self.outcomes = dict.fromkeys(self.map.all_ids, ReadOutcome.OK)
         self.flags = dict.fromkeys(self.map.all_ids, 0)
 
     def cycle(self, goals=None, pressing=(False, False, False)):
@@ -31,7 +32,7 @@ class Robot:
                 sid = reading.servo_id
                 outcome = self.outcomes[sid]
                 position = self.positions.get(sid, self.map.servo_goal_deg(sid, self.angles[k]))
-                if outcome == OK:
+                if outcome == ReadOutcome.OK:
                     reading.update(
                         {"present_position": position, "present_current": self.currents[sid]},
                         self.flags[sid],
@@ -59,13 +60,13 @@ def test_a_healthy_robot_has_no_failures():
 def test_a_dead_servo_fails_its_segment_on_the_third_missed_reply():
     robot = Robot()
     robot.run(5)
-    robot.outcomes[6] = MISS
+    robot.outcomes[6] = ReadOutcome.TIMEOUT
     assert robot.cycle() == [] and robot.cycle() == []
     (failure,) = robot.cycle()
     assert failure.segment == 1 and failure.servos == (6,) and failure.kind == "no_reply"
     assert robot.monitor.health(1) == ("failed", "servo 6: no reply for 3 cycles")
     assert robot.monitor.failed(1) and not robot.monitor.failed(0)
-    robot.outcomes[6] = OK
+    robot.outcomes[6] = ReadOutcome.OK
     robot.run(100)
     assert robot.monitor.failed(1)  # latched
     assert robot.monitor.clear(1) == [1]
@@ -74,14 +75,14 @@ def test_a_dead_servo_fails_its_segment_on_the_third_missed_reply():
 
 def test_corrupted_replies_are_the_lines_fault_not_the_servos():
     robot = Robot()
-    robot.outcomes[6] = CORRUPT
+    robot.outcomes[6] = ReadOutcome.CHECKSUM
     assert robot.run(100) == []
 
 
 def test_a_few_lost_replies_make_a_segment_suspect_not_failed():
     robot = Robot()
     for i in range(100):
-        robot.outcomes[6] = MISS if i % 10 == 0 else OK  # 10 %
+        robot.outcomes[6] = ReadOutcome.TIMEOUT if i % 10 == 0 else ReadOutcome.OK  # 10 %
         assert robot.cycle() == []
     health, reason = robot.monitor.health(1)
     assert health == "suspect" and reason is not None and "servo 6" in reason
@@ -91,7 +92,7 @@ def test_many_lost_replies_fail_the_servo():
     robot = Robot()
     found = []
     for i in range(60):
-        robot.outcomes[6] = MISS if i % 3 == 0 else OK  # a third
+        robot.outcomes[6] = ReadOutcome.TIMEOUT if i % 3 == 0 else ReadOutcome.OK  # a third
         found += robot.cycle()
     (failure,) = found
     assert failure.kind == "drops_replies" and failure.servos == (6,)
