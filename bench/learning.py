@@ -5,10 +5,10 @@ Prints ONE JSON object on stdout (progress goes to stderr). Parts:
 
 * ``three``: 3 segments, the paper's budget (3000 trials x 40 steps, alpha 0.6, gamma 0.9), both
   forms, seeds 0-4: the greedy gait's mm/step as a fraction of the exact optimum
-  (``learning.optimum``; 10.65 mm/step), median over the seeds; the same for the mm/s objective
-  against ``optimum(mdp, "mm_per_s")``.
-* ``four``: 4 segments (optimum 20.15 mm/step, 8-20 s to compute), both forms, seeds 0-4, with the
-  budget in ``BUDGETS["four"]``; and the mm/s objective.
+  (``learning.optimum``), median over the seeds; the same for the mm/s objective against
+  ``optimum(mdp, "mm_per_s")``.
+* ``four``: 4 segments, both forms, seeds 0-4, with the budget in ``BUDGETS["four"]``, against
+  the exact optimum computed in the run; and the mm/s objective.
 * ``six``: 6 segments, the paper's full budget (45,000 trials x 140 steps = 6.3 million steps,
   alpha 0.4, gamma 0.7), seed 0 (``--six-seeds`` for more), timed alone: wall time, the greedy
   gait's speed against the paper's two-motion gait and the regressive wave, the tables' bytes,
@@ -31,22 +31,8 @@ entered by hand.
 Training runs of the ``three`` and ``four`` parts are shared among ``--jobs`` processes (forked
 after the outcome tables are computed, so each has them); the six-segment runs run one at a time
 in this process, so their wall time is that of one learner on its own. ``peak_rss_bytes`` is the
-larger of this process's and its largest child's peak resident set.
-
-How the defaults were chosen (tuned on seeds 100-115, not the benchmark's 0-4; 3 segments, the
-paper's budget, median fraction of the optimum):
-
-* actor step = critic step = alpha (0.6): 0.34; actor step 0.1 alpha: 0.70-0.84; 0.3 alpha with
-  the deviation's step 0.01 alpha: 0.91 (the deviation's gradient is mostly noise, see
-  ``learning.actor_critic``);
-* clipped samples (the paper's rounding): the learner builds its gait around the all-0 and
-  all-100 deg states, 0.69; reflected: 0.82-0.91; the factored form with reflection settles on
-  a 0/100 deg gait in every seed (0.85), wrapped 0.99;
-* copying a better neighbour's actor: joint form 0.85 -> 0.98, factored 0.99 -> 1.00; on 6
-  segments 23-35 mm/step without it (over the settings tried), 39.7 with it (seeds 0-4);
-* lockstep width P: 1 to 64 change little on 3 segments (0.86-0.91 without neighbour copying),
-  P = 32 is worse than 8 with it (0.91 vs 1.00); 6 segments use P = 1024 (44 rounds), which
-  keeps the per-step overhead and the miss batches large enough for the 60 s budget.
+larger of this process's and its largest child's peak resident set. The measured figures, and
+how the learner's defaults were chosen, are in EXPERIMENTS.md.
 """
 
 from __future__ import annotations

@@ -25,11 +25,9 @@ the two-motion gait:
    * ``wire_period_fraction``: against the configured period, 1 / ``period_s``: 1.0 when the
      loop keeps up with its period, less for every overrun (each costs a whole period).
 
-   ``wire_rate_fraction_cap`` is that cap, the wire time over the period (0.904 at the
-   defaults). Target: ``wire_rate_fraction`` at least 0.95, which no loop can meet under
-   today's period policy (the cap is below it): a period closer to the wire time, measured on
-   the line, is the work that can. ``wire_period_fraction`` shows meanwhile how well the loop
-   keeps the period it has.
+   ``wire_rate_fraction_cap`` is that cap, the wire time over the period. Target:
+   ``wire_rate_fraction`` at least 0.95 (above the cap at the default margin: EXPERIMENTS.md,
+   section 7); ``wire_period_fraction`` shows how well the loop keeps the period it has.
 """
 
 from __future__ import annotations

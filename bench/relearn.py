@@ -5,9 +5,8 @@ Prints ONE JSON object on stdout (a line per run on stderr).
 
 When a segment fails the daemon relearns a gait over the working segments with
 ``controller.daemon.learn.learn_in_worker`` (``keep_best=True``: the fastest of the learned gait
-and the
-two reference gaits is walked). Keeping the best hides a weak learner, so this benchmark scores
-the learner's OWN greedy gait, ``candidates_mm_per_step["learned"]``:
+and the two reference gaits is walked). Keeping the best hides a weak learner, so this benchmark
+scores the learner's OWN greedy gait, ``candidates_mm_per_step["learned"]``:
 
 * 3 and 4 working segments: as a fraction of the exact optimum of that working set
   (``learning.optimum``), target >= ``TARGET_FRACTION_OF_OPTIMUM``;
@@ -15,20 +14,18 @@ the learner's OWN greedy gait, ``candidates_mm_per_step["learned"]``:
   (``learning.baselines``), target >= ``TARGET_RATIO_TO_REFERENCE``.
 
 The runs reproduce the shipped fault scenarios' chains (``CHAINS``) as the daemon runs them
-(``controller.daemon.runtime.Runtime._warm_start``): each relearning of a chain starts warm from
-the gait
-walked before it, the six-segment two-motion gait at first, then the gait the previous run of the
-chain kept together with the policy file that run wrote (to a temporary state directory, read
-back by ``controller.daemon.learn.warm_tables`` exactly as in the daemon). The budgets are the
-daemon's
-(``controller.daemon.learn.relearn_budget``). Every working set is also learned cold
-(``warm=None``, as
-with ``relearn.warm_start: false``). The daemon always uses seed 0; ``--seeds N`` runs 0..N-1.
+(``controller.daemon.relearn.RelearnSupervisor.warm_start``): each relearning of a chain starts
+warm from the gait walked before it, the six-segment two-motion gait at first, then the gait the
+previous run of the chain kept together with the policy file that run wrote (to a temporary
+state directory, read back by ``controller.daemon.learn.warm_tables`` exactly as in the daemon).
+The budgets are the daemon's (``controller.daemon.learn.relearn_budget``). Every working set is
+also learned cold (``warm=None``, as with ``relearn.warm_start: false``). The daemon always
+uses seed 0; ``--seeds N`` runs 0..N-1.
 
 Runs are in this process, one at a time; ``wall_s`` is the learner's own time, ``call_s`` that of
-the whole ``learn_in_worker`` call (the model, the warm start, the reference gaits, the file). The
-daemon's worker adds a process spawn and its imports (about a second) and shares two cores with
-the control loop.
+the whole ``learn_in_worker`` call (the model, the warm start, the reference gaits, the file).
+Neither includes what the daemon's worker adds: a process spawn, its imports, and the CPU it
+shares with the control loop.
 
 Keys: ``config`` (budgets, targets), ``chains``, ``runs`` (one record per run), ``sets`` (per mode
 and working set, the figures per seed) and ``summary`` (``summarise``): per mode and working

@@ -1,8 +1,8 @@
 """Time sources for the simulator: the real monotonic clock, and a manual one for tests.
 
-The simulator never reads the time itself; it asks a :class:`Clock`. Deterministic tests drive a
-:class:`ManualClock` by hand, so the same packets at the same clock times always produce the same
-bytes.
+The simulator never reads the time itself; it asks a :class:`Clock` (seconds; only differences
+matter). Deterministic tests drive a :class:`ManualClock` by hand (it never moves backward), so
+the same packets at the same clock times always produce the same bytes.
 """
 
 from __future__ import annotations

@@ -29,15 +29,15 @@ object per line, each request answered by one line, in order::
 servo or segment, at_s, the kind's parameter, duration_s); ``at_s`` in a reply is the robot time
 (seconds since it was made, :attr:`SimRobot.clock_s`) at which the fault takes effect. A bad line
 gets ``{"id": ..., "ok": false, "error": {"code": "...", "message": "..."}}`` (codes
-``bad_request``, ``bad_fault``, ``unknown_command``) and the connection stays open; a line longer
-than the limit gets that error and the connection is closed. Nothing a client sends stops the
-simulator.
+``bad_request``, ``bad_fault``, ``unknown_command``) and the connection stays open; a line over
+the limit gets ``bad_request`` and the connection is closed. Nothing a client sends stops the
+simulator, and nothing here decides when a fault is due: the caller sends it at that moment.
 
-:class:`SimControlServer` is the simulator's end (non-blocking, driven by ``wormsim``'s
-select loop); :class:`SimControlClient` the daemon's (asyncio, one request at a time, with a
-timeout; the daemon holds it in ``sim.backend.RemoteFaultInjector``),
-raising :class:`SimControlError` when the simulator cannot be reached and
-:class:`SimControlRefusedError` when it answers ``ok: false``.
+:class:`SimControlServer` is the simulator's end (non-blocking, driven by ``wormsim``'s select
+loop); :class:`SimControlClient` the daemon's (asyncio, one request at a time, with a timeout;
+the daemon holds it in :class:`sim.backend.RemoteFaultInjector`), raising
+:class:`SimControlError` when the simulator cannot be reached and :class:`SimControlRefusedError`
+when it answers ``ok: false``.
 """
 
 from __future__ import annotations

@@ -14,15 +14,13 @@ friction weights ``mu F`` for pressing segments, the tail moves by minus the wei
 and each servo's shaft goes where the mechanism lets it (``sign theta / 2 + offset``), so a servo
 whose setpoint is beyond the wall loads up and draws current up to stall.
 
-The body is a :class:`wormcore.kinematics.Body` (the kinematic model on plain floats, fast enough
-for
-sub-steps every tick: the control-loop benchmark runs this simulator inside its measured cycle).
-Each tick is cut into sub-steps of at most ``substep_deg`` of free-angle change; per sub-step the
-robot gives :meth:`~wormcore.kinematics.Body.advance` every segment's free angle and the summed
-torque
-with which its driving servos press it on the wall (each one's compliant position loop against
-the contact angle, saturating at its own torque cap, so a weak servo grips less). A limp segment
-is first relaxed (:meth:`~wormcore.kinematics.Body.relax`: it rests where it is) and passed as limp;
+The body is a :class:`wormcore.kinematics.Body` (the kinematic model on plain floats, cheap
+enough for sub-steps every tick, ``tick_s``: 5 ms by default). Each tick is cut into sub-steps of
+at most ``substep_deg`` of free-angle change; per sub-step the robot gives
+:meth:`~wormcore.kinematics.Body.advance` every segment's free angle and the summed torque with
+which its driving servos press it on the wall (each one's compliant position loop against the
+contact angle, saturating at its own torque cap, so a weak servo grips less). A limp segment is
+first relaxed (:meth:`~wormcore.kinematics.Body.relax`: it rests where it is) and passed as limp;
 a segment with a broken link is passed as unwalled.
 
 Modelling choices beyond ``DESIGN.md``:

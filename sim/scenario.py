@@ -393,7 +393,7 @@ def summarise(
         if after:
             # with a stored gait the resume is a matter of cycles on the shared clock; when a
             # gait was learned, the learning's wall time (on the shared clock a relearning run
-            # takes a fixed time, controller.daemon.runtime.LOCKSTEP_LEARN_S)
+            # takes a fixed time, controller.daemon.relearn.LOCKSTEP_LEARN_S)
             resume_cycles = after[0]["cycle"] - last_failure_cycle
             if after[0].get("learn_wall_s") is not None:
                 resume_s = float(after[0]["learn_wall_s"])

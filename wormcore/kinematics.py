@@ -60,8 +60,8 @@ a_j|)`` (exactly b_i once it has arrived). The contact angles are evaluated at e
 x at the start of each sub-step, so a segment that crawls into a narrower section grips earlier.
 
 Accuracy. The scheme is first order in ``substep_deg`` (weights are taken at the end of each
-sub-step, so a segment that starts to press mid-sub-step anchors for all of it); see
-``RobotParams.substep_deg`` for the measured error of the default.
+sub-step, so a segment that starts to press mid-sub-step anchors for all of it); the measured
+error of the default is in EXPERIMENTS.md ("Other measurements").
 
 Implementations
 ===============
@@ -306,8 +306,8 @@ def weighted_median_scalar(values: Sequence[float], weights: Sequence[float]) ->
     """Weighted median of one short list of floats: the scalar implementation of the tie rule.
 
     The tie rule of the module docstring, by sorting and one pass over the cumulative weight;
-    ``weighted_median`` gives the same value (tested). For the six segments of one body this takes
-    about 1 us, some fifty times less than ``weighted_median`` on one list (numpy's call overhead).
+    ``weighted_median`` gives the same value (tested). For the few segments of one body it avoids
+    numpy's per-call overhead (EXPERIMENTS.md, section 8, gives the cost).
     """
     n = len(values)
     if n == 0:

@@ -1,11 +1,12 @@
 """The servo layout of a segment and the angle <-> position formula: one place for both.
 
 Segment k (0-based, segment 0 the tail) is driven by four servos, in slot order near A, near C,
-far A, far C; by default they have IDs 4k+1 .. 4k+4. A servo's position follows its segment's
-exterior angle theta as ``position = sign * theta / 2 + offset``: A joints turn by +theta/2,
-C joints by -theta/2, mirrored on the far side, so the default signs per slot are +1, -1, -1, +1.
-The controller's calibration (signs and offsets from the config) and the simulator's servos both
-use :class:`JointCalibration`.
+far A, far C; by default they have IDs 4k+1 .. 4k+4. A servo's position (degrees) follows its
+segment's exterior angle theta as ``position = sign * theta / 2 + offset``: A joints turn
+by +theta/2, C joints by -theta/2, mirrored on the far side, so the default signs per slot are
+(+1, -1, -1, +1). :class:`JointCalibration` is that formula, used by both the controller's
+calibration (signs and offsets from the config) and the simulator's servos. Also here: the
+fewest working segments that can still crawl (:data:`MIN_WORKING_SEGMENTS`). Pure: no I/O.
 """
 
 from __future__ import annotations

@@ -177,12 +177,10 @@ class RobotParams:
     servo: ServoSpec = field(default_factory=ServoSpec)
     course: Course = field(default_factory=Course)
     substep_deg: float = 2.5
-    """Largest change of any segment's free angle per integration sub-step (the integration
-    error is first order in it). At 2.5 deg the reference gaits' mm per step are within 0.42 %
-    of the converged value and random transitions between the paper's levels within 1.3 %
-    (summed absolute error over summed distance; 1.6 % at random continuous angles). 2 deg gives
-    0.35 % and 1.1 % at 1.25 times the cost, 5 deg 0.7 % and 2.7 %. Checked in
-    ``tests/sim/test_batch.py``."""
+    """Largest change of any segment's free angle per integration sub-step, in degrees (the
+    integration error is first order in it). ``tests/wormcore/test_batch.py`` holds the default
+    within 1 % of a ten times finer one on the reference gaits and within 1.5 % on random
+    transitions; EXPERIMENTS.md ("Other measurements") has the measured errors."""
 
     def __post_init__(self) -> None:
         if self.n_segments < 1:

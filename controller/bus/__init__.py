@@ -1,1 +1,1 @@
-"""The servo bus: the transport seam (``transport``) and the half-duplex line (``bus``)."""
+"""The servo bus: transport, typed requests, the sans-IO exchange, the line, the backends."""

@@ -10,8 +10,7 @@ A backend checks its URL and options against the config before anything is opene
 (:meth:`Backend.check`, for the config's errors), opens the port (again after a loss: the same
 simulated robot), and hands out the :class:`FaultInjector` of what it simulates. A separate
 simulator (``wormsim --pty --control PATH``) is reached through :meth:`Backend.remote_injector`.
-A scheme not in :data:`BACKENDS` (``loop://``, ``socket://``) is left to pyserial, as a device
-path is.
+Any other URL (``loop://``, ``socket://``) and a device path are opened by pyserial itself.
 
 The implementations live above this module's reach (the simulator must not import the
 controller, nor the controller the simulator), so they match these Protocols by shape; what

@@ -2,11 +2,13 @@
 
 One class, :class:`SerialTransport`, drives anything pyserial can open: a real tty (a USB-RS485
 adapter or an on-board UART), a pseudo-terminal (the simulator in its own process), or a port
-that a transport backend opens for its URL scheme (``controller.bus.backends``), whose opener
-:func:`open_serial` takes. The port is put in non-blocking mode (``timeout=0``,
-``write_timeout=0``); reads wait on ``loop.add_reader(port.fileno())`` and so cost the loop
-nothing while the line is quiet. A port without a file descriptor falls back to reads
-in a worker thread with a short poll, so even then nothing blocks the loop.
+that a transport backend opens for its URL scheme (``controller.bus.backends``: its
+:data:`Opener` is handed to :func:`open_serial`). The port is put in non-blocking mode
+(``timeout=0``, ``write_timeout=0``); reads wait on ``loop.add_reader(port.fileno())`` and so
+cost the loop nothing while the line is quiet. A port without a file descriptor falls back to
+reads in a worker thread with a short poll, so even then nothing blocks the loop. Every failure
+of the port is a :class:`~wormcore.errors.TransportError`. Bytes only: framing, timeouts and
+retries are the bus's.
 
 Linux extras that a real adapter wants and a pty or some USB adapters refuse (they answer
 ENOTTY or EINVAL): kernel RS485 mode (the driver toggles the transmitter) and ``low_latency``

@@ -239,8 +239,7 @@ class CommandHandlers:
         return {"cleared": cleared, "working_segments": list(self._robot.working)}
 
     async def learn(self, args: Args) -> dict[str, Any]:
-        """Learn a gait over the working segments in a worker process (see
-        controller.daemon.learn)."""
+        """Learn a gait over the working segments in a worker (``controller.daemon.learn``)."""
         check_args(args, {"budget_s": (int, float), "trials": (int,), "steps": (int,)})
         if self._relearn.learning:
             raise CommandError(ErrorCode.REFUSED, "a gait is being learned already; see status")

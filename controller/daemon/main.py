@@ -6,8 +6,7 @@ Start-up, in this order, so that nothing touches the servos before the daemon kn
 only one and its config is sound:
 
 1. the config (``controller.daemon.config``; a bad one: one line on stderr, exit status 2);
-2. logging (``controller.daemon.logs``: JSON lines with journald priorities, readable on a
-terminal);
+2. logging (``controller.daemon.logs``: JSON lines for journald, or readable on a terminal);
 3. the socket (``controller.daemon.server``): a second daemon on the same socket stops here, exit 1;
 4. the bus: the serial port, or a port of a transport backend's URL scheme
    (``controller.bus.backends``; ``sim://``: the in-process simulated robot, which the simulator

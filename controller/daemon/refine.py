@@ -5,11 +5,10 @@ world (a narrower pipe, other friction). After resuming, the daemon therefore ke
 tables (the critic V and the factored actor's means and deviations over the working segments)
 and updates them from what the robot measures: every finished step is a transition from the state
 the previous step commanded to the one this step commanded, and its reward is the distance the
-odometer measured over it (from the measured grips and angles, ``controller.robot.odometry``), in
-the
-learner's units (``reward_scale_mm``). The updates are the learner's own one-step Actor-Critic
-updates (``learning.actor_critic.td_errors`` and ``apply_update``): a microsecond-scale numpy
-call once per step, run in the control loop between cycles.
+odometer measured over it (from the measured grips and angles, ``controller.robot.odometry``),
+in the learner's units (``reward_scale_mm``). The updates are the learner's own one-step
+Actor-Critic updates (``learning.actor_critic.td_errors`` and ``apply_update``): one numpy call
+per finished step, run in the control loop between cycles.
 
 Walking the gait alone teaches the critic but not the actor (the gait's steps are the actor's
 means, so they carry no policy gradient). So every ``explore_every_steps`` gait steps the robot
@@ -28,8 +27,9 @@ distances over the sum of their mean durations (defined once each was measured).
 consecutive steps would weigh a cycle's transitions unevenly whenever it does not hold whole laps
 or an excursion broke into it.
 
-Nothing here touches the bus or the clock: ``Runtime`` asks ``next_step`` for the targets of the
-next step and reports each finished step with ``measured``.
+Nothing here touches the bus or the clock: the relearn supervisor
+(:class:`~controller.daemon.relearn.RelearnSupervisor`) asks :meth:`Refiner.next_step` for the
+targets of the next step and reports each finished step (mm, s) with :meth:`Refiner.measured`.
 """
 
 from __future__ import annotations

@@ -16,21 +16,22 @@ while a gait over the working segments is learned).
 The runtime keeps the loop, its clock, the state machine and the step advance; its collaborators
 own the rest, each its own state:
 
-- :class:`~controller.daemon.link.BusLink`: the bus lost (its port failed, or no servo answers),
-  the reconnection, the take-over after it;
-- :class:`~controller.daemon.schedule.ReadSchedule`: who is read each cycle, with which plan and
-  retries;
-- :class:`~controller.daemon.relearn.RelearnSupervisor`: the known gaits, relearning, online
-  refinement, saving;
-- :class:`~controller.daemon.commands.CommandHandlers`: the socket commands, their arguments
-  checked (served between cycles; none waits on the bus except ``estop``, which sends torque off
-  at once);
-- :class:`~controller.daemon.faults.StepFaults`: the simulator's fault injector and the faults
-  held for a gait step;
-- :class:`~controller.daemon.report.Report`: status, telemetry and the periodic summary, from a
-  :class:`~controller.daemon.state.Snapshot`.
+- :class:`~controller.daemon.link.BusLink`: the bus lost (its port failed, or no servo answers
+  at all), the reopening of the port in a worker thread, and the take-over once servos answer;
+- :class:`~controller.daemon.schedule.ReadSchedule`: which servo is read each cycle, with which
+  read plan and how many retries, and each outcome handed to health;
+- :class:`~controller.daemon.relearn.RelearnSupervisor`: the known gaits, the relearning runs,
+  online refinement of the gait walked, and the saving of refined tables;
+- :class:`~controller.daemon.commands.CommandHandlers`: the socket commands and their argument
+  checks, run between cycles (a command that switches torque writes it to the bus at once);
+- :class:`~controller.daemon.faults.StepFaults`: the simulator's fault injector, if there is
+  one, and the faults held for a gait step;
+- :class:`~controller.daemon.report.Report`: status, telemetry and the periodic summary, built
+  from a :class:`~controller.daemon.state.Snapshot` of the runtime.
 
-Each takes its own settings from the config (:class:`~controller.daemon.config.Config`).
+Each takes its own settings from the config (:class:`~controller.daemon.config.Config`). Times
+are seconds on the runtime's clock (:meth:`Runtime.now_s`: the event loop's, or in lockstep the
+cycle count times the period); angles are segment degrees, tail first.
 """
 
 from __future__ import annotations

@@ -5,7 +5,10 @@ Every cycle each servo is read once with the cycle's plan (``loop.read_fields``)
 and voltage too, ``health_read_fields``). A failed segment's servos are read only now and then,
 one every ``FAILED_PROBE_EVERY`` cycles (each read of a dead servo waits out its timeouts and
 retries, which would stretch every cycle), and a servo that did not answer last time is asked
-without retries. Each reply updates its servo's reading, and each outcome goes to health.
+without retries. Each reply updates its servo's reading, and each outcome
+(:class:`~controller.bus.exchange.ReadOutcome`) goes to health. A cycle in which more than one
+servo was asked and none answered is reported as silent and leaves the segments as they were
+(the bus link counts such cycles). It reads; it does not write goals or judge health.
 """
 
 from __future__ import annotations
@@ -49,8 +52,7 @@ class ReadSchedule:
             segment.refresh(self._servo_map)
 
     async def read_whole(self) -> list[int]:
-        """Every servo read whole, at once (a take-over); returns the servos that did not
-        answer."""
+        """Every servo read whole, at once (a take-over); returns the servos that did not answer."""
         result = await self._bus.cycle(self.full_plan)
         for sid, values in result.readings.items():
             self._reading_of[sid].update(values, int(result.status.get(sid, 0)))

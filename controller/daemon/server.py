@@ -18,12 +18,13 @@ line, at most :data:`MAX_LINE_BYTES` bytes a line not counting the newline.
   client may keep sending requests on the same connection: replies and events interleave, always
   as whole lines.
 
-Error codes (the ``*`` constants below): ``bad_json`` (not UTF-8 or not JSON), ``bad_request``
-(not an object, no or non-string ``cmd``, ``args`` not an object), ``unknown_command`` (the
-message lists the known ones), ``bad_args`` / ``refused`` / ``not_sim`` (raised by handlers as
-:class:`CommandError`), ``internal`` (a handler bug: logged with its traceback, the daemon keeps
-serving), ``line_too_long`` (then the connection is closed) and ``busy`` (more than
-``max_clients`` connections: the newcomer gets this one line and is closed).
+Error codes (:class:`~wormcore.wire.ErrorCode`): ``bad_json`` (not UTF-8 or not JSON),
+``bad_request`` (not an object, no or non-string ``cmd``, ``args`` not an object),
+``unknown_command`` (the message lists the known ones), the handlers' own (``bad_args``,
+``refused``, ``not_sim``, ``sim_unreachable``, raised as :class:`~wormcore.wire.CommandError`),
+``internal`` (a handler bug: logged with its traceback, the daemon keeps serving),
+``line_too_long`` (then the connection is closed) and ``busy`` (more than ``max_clients``
+connections: the newcomer gets this one line and is closed).
 
 Nothing a client does can stall the daemon: replies are written with a per-client timeout (a
 client that stops reading is disconnected), and :meth:`ControlServer.publish` never waits: it

@@ -23,9 +23,11 @@ gripping, not a fault: the currents are judged against what the press explains):
 * Pressing, one servo's load current (above idle) is below ``weak_ratio`` of its siblings'
   median: that servo is "weak".
 
-``step_evidence`` such steps (consecutive for the segment) fail it. A segment with a failed servo
-is failed. Failures latch until ``clear``; a suspect segment is ok again after ``window_cycles``
-clean cycles.
+``step_evidence`` such steps in a row fail the segment, and so does any failed servo of it.
+Failures latch until ``clear``; a suspect segment is ok after ``window_cycles`` clean cycles.
+
+Reads come in as the bus's :class:`~controller.bus.exchange.ReadOutcome` (``observe_read``);
+only TIMEOUT is a miss. The ``health`` config section (:class:`HealthConfig`) is declared here.
 
 A lost bus (the port itself failed, see :class:`wormcore.errors.BusLostError`) is no evidence
 about any servo: the reads of a cycle count only once ``end_cycle`` judges them, so the runtime

@@ -1,16 +1,18 @@
 """The robot as the controller sees it: segments of four servos, angles from their positions, grips.
 
-Each servo's position follows its segment's exterior angle theta through a sign and an offset
-from the config, by the formula of ``wormcore.layout.JointCalibration``
+Each servo's position follows its segment's exterior angle theta (degrees) through a sign and an
+offset from the config, by the formula of :class:`wormcore.layout.JointCalibration`
 (``position = sign * theta / 2 + offset``; the default signs make A joints turn +theta/2 and C
 joints -theta/2, mirrored on the far side). The segment's measured angle is the mean of what its
-answering servos imply; a servo that did not answer this cycle keeps its last reading, marked
-stale.
+answering servos imply; a servo that did not answer this cycle keeps its last reading (stale).
 
 Gripping is sensed as the paper does, from current: a segment grips when the mean current of its
 servos has been above the grip threshold for ``confirm_cycles`` consecutive readings, and stops
-gripping when it falls below the (lower) release current: hysteresis, so a current hovering at
-the threshold does not flicker.
+gripping when it falls below the (lower) release current (mA): hysteresis, so a current
+hovering at the threshold does not flicker.
+
+The ``robot`` and ``grip`` config sections (:class:`RobotConfig`, :class:`GripConfig`) are
+declared here. Nothing here touches the bus: the read schedule feeds the readings in.
 """
 
 from __future__ import annotations

@@ -91,3 +91,26 @@ def test_the_fast_wire_time_is_about_a_quarter() -> None:
     bytes_on_line = (8 + 26) * 24 + 80
     assert fast == pytest.approx(bytes_on_line * 10 / 460800 + 24 * 100e-6, rel=1e-12)
     assert 0.25 < fast / base < 0.3  # the return delays do not shrink with the baud rate
+
+
+def test_the_port_handlers_share_is_reported_beside_the_bus_only_rest() -> None:
+    out = figures(port_cpu_s=0.2)  # of the 1 s outside the robot, 0.2 s inside the sim:// port
+    assert out["bus_cpu_s_per_cycle"] == pytest.approx(0.0005)  # unchanged: port included
+    assert out["port_cpu_s_per_cycle"] == pytest.approx(0.0001)
+    assert out["bus_only_cpu_s_per_cycle"] == pytest.approx(0.0004)
+    assert out["bus_only_ratio"] == pytest.approx(0.005)
+    assert figures()["bus_only_cpu_s_per_cycle"] == figures()["bus_cpu_s_per_cycle"]
+    fast = figures(cpu_s=4.4, port_cpu_s=0.3, wire_s=0.02, baud=460800)
+    assert bus.with_fast_line(figures(), fast)["bus_only_ratio_460800"] == pytest.approx(0.0275)
+    with pytest.raises(ValueError, match="port's CPU time"):
+        figures(port_cpu_s=1.5)  # more than the 1 s outside the robot
+    with pytest.raises(ValueError, match="port's CPU time"):
+        figures(port_cpu_s=-0.1)
+
+
+def test_the_ports_share_is_a_lower_bound() -> None:
+    # 1 s inside the port's calls, 0.6 s of it inside the robot, 1000 calls of 50 us of timing,
+    # and 0.1 s off the CPU: at most 0.25 s can have been the port's own CPU time.
+    assert bus.port_cpu_s(1.0, 1000, 50e-6, 0.6, 0.1) == pytest.approx(0.25)
+    assert bus.port_cpu_s(1.0, 1000, 50e-6, 0.6, -0.01) == pytest.approx(0.35)  # clock jitter
+    assert bus.port_cpu_s(0.1, 1000, 50e-6, 0.6, 0.0) == 0.0

@@ -1,5 +1,4 @@
-"""Warm starts (learning.warm, controller.daemon.learn.warm_tables): tables for a smaller working
-set."""
+"""Warm starts (learning.warm, controller.daemon.learn.warm_tables) for a smaller working set."""
 
 from __future__ import annotations
 

@@ -7,17 +7,16 @@ spells every key out with its default, ``deploy/wormd.yaml`` is the real robot.
 
 Where things are:
 
-- the generic validator (field specs, the :class:`~wormcore.settings.Section` base, the loader
-  of type hints, key-path errors, the YAML loader refusing duplicate keys, line numbers):
-  :mod:`wormcore.settings`, so that any component can declare its settings type;
-- the sections of the robot's components, with them: ``robot`` and ``grip``
-  (:mod:`controller.robot.segments`), ``health`` (:mod:`controller.robot.health`);
-- the daemon's own sections (bus, loop, gait, safety, relearn, refine, socket, logging, model,
-  sim): :mod:`.sections`;
-- the whole (:class:`Config`), what is derived from it and the checks that span sections (the
-  loop period against the line's wire time, the port's URL as its transport backend judges it):
-  :mod:`.schema`;
-- loading, from a file or parsed data, and the command line's overrides: :mod:`.loading`.
+- :mod:`wormcore.settings`: the generic validator (field specs, the
+  :class:`~wormcore.settings.Section` base, the loader of type hints, key-path errors, the YAML
+  loader refusing duplicate keys, line numbers), so that any component can declare its settings;
+- :mod:`controller.robot.segments` (``robot``, ``grip``) and :mod:`controller.robot.health`
+  (``health``): the sections of the robot's components, kept with them;
+- :mod:`.sections`: the daemon's own sections (bus, loop, gait, safety, relearn,
+  refine, socket, logging, model, sim);
+- :mod:`.schema`: the whole (:class:`Config`), what is derived from it, and the checks that span
+  sections (the loop period against the line's wire time, the port's URL as its backend judges it);
+- :mod:`.loading`: loading, from a file or parsed data, and the command line's overrides.
 
 Everything is importable from here.
 """

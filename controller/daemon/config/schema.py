@@ -1,11 +1,12 @@
-"""The whole configuration (:class:`Config`), what is derived from it, and the checks that
-span sections.
+"""The whole configuration (:class:`Config`), what is derived from it, the cross-section checks.
 
 :class:`Config` has one field per YAML section, in the order the deploy files list them. What
 spans sections is checked by :func:`check_config` (from loading and from the command line's
 overrides): the loop period against the line's wire time, the simulator's own section, and the
 port's URL against the config, which the port's transport backend checks
-(:mod:`controller.bus.backends`: no config module imports what implements a scheme).
+(:mod:`controller.bus.backends`: no config module imports what implements a scheme). Derived
+from it: the line's wire time per cycle (s), the control period (s), the fields a whole read
+covers, the in-process simulator's URL, and what a backend is told of the config.
 """
 
 from __future__ import annotations

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-import types
-
 import numpy as np
 import pytest
 
+from learning import learners
 from learning.actor_critic import train_actor_critic
 from learning.learners import evaluate, train
 from learning.mdp import GaitMDP
@@ -44,9 +42,7 @@ def test_q_learning_goes_to_train_q(three, monkeypatch):
         calls.append((mdp, config, progress))
         return sentinel
 
-    fake = types.ModuleType("learning.qlearning")
-    fake.train_q = fake_train_q  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "learning.qlearning", fake)
+    monkeypatch.setattr(learners, "train_q", fake_train_q)
     config = TrainConfig(algorithm="q-learning", trials=5, steps=5)
     progress = print
     assert train(three, config, progress) is sentinel
