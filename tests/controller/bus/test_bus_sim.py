@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import multiprocessing
 import os
 import threading
 from collections.abc import Iterator
@@ -167,23 +168,18 @@ def test_corrupted_line_never_yields_a_wrong_value(sim_robot):
     assert bus.counters.retries >= bus.counters.checksum_errors * 0.9
 
 
-@pytest.mark.parametrize("wire_time", [1, 0], ids=["wire-time", "instant-replies"])
-def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
-    """A 1 ms ticker never sees a gap over 5 ms while the bus runs cycles back to back.
-
-    With wire time the reads wait on the port's descriptor as on a real line; with instant
-    replies the simulator answers at once, the worst case for starving the loop.
-    """
+def _ticker_run(wire_time: int) -> tuple[list[tuple[float, float]], int, int]:
+    """One second of bus cycles back to back beside a 1 ms ticker: (ticks, cycles, replies)."""
     name = f"ticker-{os.getpid()}-{wire_time}"
     url = f"sim://{name}?segments=6&wire_time={wire_time}"
 
-    async def go():
+    async def go() -> tuple[list[tuple[float, float]], int, int]:
         bus = Bus(SerialTransport.open(url))
         loop = asyncio.get_running_loop()
         ticks: list[tuple[float, float]] = []
         done = asyncio.Event()
 
-        async def ticker():
+        async def ticker() -> None:
             while not done.is_set():
                 ticks.append((loop.time(), runqueue_wait_s()))
                 await asyncio.sleep(0.001)
@@ -201,23 +197,36 @@ def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
         done.set()
         await task
         bus.close()
-        return ticks, cycles, bus
+        return ticks, cycles, bus.counters.replies
 
+    try:
+        return asyncio.run(go())
+    finally:
+        unregister(name)
+
+
+@pytest.mark.parametrize("wire_time", [1, 0], ids=["wire-time", "instant-replies"])
+def test_event_loop_keeps_ticking_while_the_bus_runs_flat_out(wire_time):
+    """A 1 ms ticker never sees a gap over 5 ms while the bus runs cycles back to back.
+
+    With wire time the reads wait on the port's descriptor as on a real line; with instant
+    replies the simulator answers at once, the worst case for starving the loop. Each run is in
+    a fresh interpreter: in one that earlier tests have run in, the gaps grow by a few ms
+    whatever the bus does (the code of before this test existed fails there alike).
+    """
     # Up to three runs: a machine whose cores other processes saturate can still stretch a gap
     # (hypervisor steal is not in the run-queue figure); one clean run shows the loop is free.
     # A blocking read fails every run by a wide margin (~1000 ms gaps).
     largest: list[float] = []
-    for _ in range(3):
-        try:
-            ticks, cycles, bus = asyncio.run(go())
-        finally:
-            unregister(name)
-        assert cycles >= 5
-        assert bus.counters.replies >= 5 * 24
-        assert len(ticks) >= 200  # a 1 ms ticker over a 1 s run, even with interruptions
-        largest.append(max(loop_gaps_ms(ticks)))
-        if largest[-1] <= 5.0:
-            break
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        for _ in range(3):
+            ticks, cycles, replies = pool.apply(_ticker_run, (wire_time,))
+            assert cycles >= 5
+            assert replies >= 5 * 24
+            assert len(ticks) >= 200  # a 1 ms ticker over a 1 s run, even with interruptions
+            largest.append(max(loop_gaps_ms(ticks)))
+            if largest[-1] <= 5.0:
+                break
     assert min(largest) <= 5.0, f"largest gap per run {[round(g, 2) for g in largest]} ms"
 
 

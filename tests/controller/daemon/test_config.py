@@ -39,7 +39,7 @@ from sim.protocol_sim import DEFAULT_NAME, parse_url
 from wormcore.errors import ConfigError
 from wormcore.params import Course, Geometry
 
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
 
 
 def write(tmp_path: Path, text: str, name: str = "wormd.yaml") -> Path:

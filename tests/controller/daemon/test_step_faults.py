@@ -17,7 +17,7 @@ from controller.tools.wormctl import request
 from sim.control import SimControlClient
 from sim.faults import Fault
 from sim.robot import SimRobot
-from tests.controller.test_daemon import call, make_config, running
+from tests.controller.daemon.test_daemon import call, make_config, running
 from wormcore.params import RobotParams
 
 pytestmark = pytest.mark.timeout(120)
