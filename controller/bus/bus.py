@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -72,9 +71,6 @@ _NOBODY: Final = frozenset((proto.LONG_PACKET_ID, proto.BROADCAST_ID))
 
 #: Minimum interval between two warnings about the same servo and kind of failure.
 _WARN_INTERVAL_S: Final = 5.0
-#: The longest a run of transactions keeps the event loop to itself: a line that answers at
-#: once (the in-process simulator) would otherwise never suspend a cycle of transactions.
-LOOP_TURN_EVERY_S: Final = 0.001
 #: The counters an exchange tallies besides rx_bytes (see :class:`Exchange`).
 _TROUBLE: Final = (
     "echo_errors",
@@ -264,7 +260,6 @@ class Bus:
         self.per_servo: dict[int, LineCounters] = {}
         self._lock = asyncio.Lock()
         self._line_free_at = 0.0  # loop time at which the bytes already written are out
-        self._last_turn_s = -math.inf  # loop time at which this bus last gave the loop a turn
         self._last_warning: dict[tuple[int, str], float] = {}
         self._suppressed: dict[tuple[int, str], int] = {}
 
@@ -486,12 +481,12 @@ class Bus:
     async def _attempt(self, request: Request, sc: LineCounters) -> Reply | Failure:
         """Write ``request`` once and drive its :class:`Exchange` with what the line returns."""
         loop = asyncio.get_running_loop()
-        # Give the loop a turn at least every LOOP_TURN_EVERY_S, so that a cycle of instant
-        # transactions does not starve every other task (a turn costs ~10 us of CPU, which is
-        # much at 460800 baud when taken before every transaction).
-        if loop.time() - self._last_turn_s >= LOOP_TURN_EVERY_S:
-            await asyncio.sleep(0)
-            self._last_turn_s = loop.time()
+        # Give the loop a turn before every transaction: a line that answers at once (the
+        # in-process simulator) would otherwise never suspend a cycle of transactions, and
+        # starve every other task; the turn's poll also lets other threads have the GIL (the
+        # in-process simulator's physics: yielding only every millisecond starved it, and
+        # bench/loop.py's 50 Hz run then saw segments "not move").
+        await asyncio.sleep(0)
         transport = self.transport
         stale = transport.discard_input()
         if stale:
