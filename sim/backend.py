@@ -35,6 +35,7 @@ from sim.robot import SimRobot
 from wormcore.errors import ConfigError
 from wormcore.layout import default_servo_ids
 from wormcore.params import RobotParams
+from wormcore.settings import show
 
 #: The names of the fault kinds' parameters, each a number argument of the ``fault`` command.
 PARAMETERS: Final[tuple[str, ...]] = tuple(
@@ -165,18 +166,6 @@ class RemoteFaultInjector:
             raise ValueError(f"the simulator refused: {exc.message}") from None
 
 
-def _show(value: object, limit: int = 60) -> str:
-    """A URL option or config value as a user writes it (YAML's null, true, false)."""
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int) and value.bit_length() > 64:
-        return f"an integer of {value.bit_length()} bits"
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 class SimBackend:
     """``sim://NAME?...`` ports: the in-process simulated robot behind pyserial's URL handler.
 
@@ -216,8 +205,8 @@ class SimBackend:
                 problems.append(
                     Problem(
                         "bus.port",
-                        f"{url} asks for {option}={_show(value)}, but {key} is "
-                        f"{_show(configured)}; give it in one place",
+                        f"{url} asks for {option}={show(value)}, but {key} is "
+                        f"{show(configured)}; give it in one place",
                     )
                 )
         if tuple(map(tuple, context.servo_ids)) != default_servo_ids(n_segments):

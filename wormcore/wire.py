@@ -45,9 +45,9 @@ class ErrorCode(StrEnum):
 class CommandError(WormdError):
     """A request that cannot be carried out; becomes an ``ok: false`` reply with this code."""
 
-    def __init__(self, code: ErrorCode | str, message: str) -> None:
+    def __init__(self, code: ErrorCode, message: str) -> None:
         super().__init__(message)
-        self.code = ErrorCode(code)  # ValueError for a code that is not an ErrorCode
+        self.code = ErrorCode(code)  # also at run time: ValueError for a code not in the enum
         self.message = message
 
     def to_json(self) -> dict[str, str]:
@@ -89,7 +89,7 @@ def ok_reply(request_id: Any, result: Any) -> dict[str, Any]:
     return {"id": request_id, "ok": True, "result": result}
 
 
-def error_reply(request_id: Any, code: ErrorCode | str, message: str) -> dict[str, Any]:
+def error_reply(request_id: Any, code: ErrorCode, message: str) -> dict[str, Any]:
     """An ``ok: false`` reply; ``message`` folded onto one line."""
     return {
         "id": request_id,

@@ -46,7 +46,7 @@ from controller.daemon.sdnotify import Notifier
 from controller.daemon.server import ControlServer
 from wormcore.cliutil import EXIT_USAGE, VERSION, OneLineParser
 from wormcore.errors import ConfigError, WormdError
-from wormcore.wire import CommandError
+from wormcore.wire import CommandError, ErrorCode
 
 log = structlog.get_logger("wormd")
 
@@ -79,7 +79,7 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
 
     async def handle(cmd: str, args: dict[str, Any]) -> Any:
         if runtime is None:
-            raise CommandError("refused", "wormd is starting; try again in a moment")
+            raise CommandError(ErrorCode.REFUSED, "wormd is starting; try again in a moment")
         return await runtime.handle(cmd, args)
 
     path = socket_path(config)

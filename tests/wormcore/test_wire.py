@@ -52,11 +52,12 @@ def test_replies_have_the_documented_shape() -> None:
 
 
 def test_a_code_outside_the_enum_is_refused() -> None:
+    # mypy refuses a plain string; these check the run-time guard behind it
     with pytest.raises(ValueError, match="not_a_code"):
-        CommandError("not_a_code", "x")
+        CommandError("not_a_code", "x")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="nope"):
-        error_reply(None, "nope", "x")
-    error = CommandError("sim_unreachable", "the simulator is gone")
+        error_reply(None, "nope", "x")  # type: ignore[arg-type]
+    error = CommandError("sim_unreachable", "the simulator is gone")  # type: ignore[arg-type]
     assert error.code is ErrorCode.SIM_UNREACHABLE
     assert error.to_json() == {"code": "sim_unreachable", "message": "the simulator is gone"}
 
