@@ -78,26 +78,26 @@ def test_codes_are_their_wire_strings() -> None:
     assert MAX_LINE_BYTES == 65536
 
 
-def test_every_code_the_project_raises_is_an_error_code() -> None:
-    """A code spelled as a string anywhere in the source must be an ErrorCode member."""
+def test_every_code_the_project_raises_is_an_error_code_member() -> None:
+    """No code is spelled as a string in the source: each one names an ErrorCode member."""
     root = Path(__file__).resolve().parents[2]
     # where each maker takes its code: CommandError(code, message), error_reply(id, code, ...)
-    makers = {"CommandError": 0, "RequestError": 0, "error_reply": 1, "_error": 1}
-    found: dict[str, list[str]] = {}
+    makers = {"CommandError": 0, "error_reply": 1}
+    members: list[str] = []
+    spelled: list[str] = []
     for path in [*root.glob("controller/**/*.py"), *root.glob("sim/*.py")]:
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if not isinstance(node, ast.Call):
                 continue
             name = getattr(node.func, "id", getattr(node.func, "attr", None))
-            if name not in makers:
+            if name not in makers or len(node.args) <= makers[name]:
                 continue
-            position = makers[name]
-            if len(node.args) < position + 2:  # not a code and a message
-                continue
-            arg = node.args[position]
+            arg = node.args[makers[name]]
+            where = f"{path.relative_to(root)}:{node.lineno}"
             if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
-                found.setdefault(arg.value, []).append(f"{path.name}:{node.lineno}")
-    assert found, "the scan found no error codes at all: it is not reading the source"
-    known = {code.value for code in ErrorCode}
-    unknown = {code: where for code, where in found.items() if code not in known}
-    assert not unknown, f"codes that are not ErrorCode members: {unknown}"
+                spelled.append(f"{where} {arg.value!r}")
+            elif isinstance(arg, ast.Attribute) and getattr(arg.value, "id", None) == "ErrorCode":
+                assert arg.attr in ErrorCode.__members__, f"{where}: no ErrorCode.{arg.attr}"
+                members.append(where)
+    assert len(members) > 20, "the scan found too few error codes: it is not reading the source"
+    assert not spelled, f"codes spelled as strings: {spelled}"
