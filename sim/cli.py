@@ -42,7 +42,6 @@ from sim.clock import MonotonicClock
 from sim.control import SimControlServer
 from sim.faults import check_targets, load_scenario
 from sim.robot import SimRobot
-from sim.scenario import main as scenario_main
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from wormcore.errors import ConfigError
 from wormcore.params import Course, RobotParams
@@ -135,6 +134,10 @@ def _error(message: str) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     arguments = list(sys.argv[1:] if argv is None else argv)
     if arguments[:1] == ["scenario"]:  # the fault harness (sim.scenario)
+        # The harness (the daemon's config, wormctl, learning) is imported only for `scenario`:
+        # at module level it doubled the start-up of every `wormsim --pty` (0.73 -> 1.45 s).
+        from sim.scenario import main as scenario_main  # noqa: PLC0415 - start-up time
+
         return scenario_main(arguments[1:])
     args = build_parser().parse_args(arguments)
     if not args.pty:
