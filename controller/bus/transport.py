@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import termios
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import serial
@@ -70,19 +72,72 @@ class SerialOptions:
 Opener = Callable[[], serial.SerialBase]
 
 
+def port_holders(device: str, proc: Path = Path("/proc")) -> list[str]:
+    """The processes that have ``device`` open, as ``"pid N (command)"``, from ``/proc``.
+
+    Processes this user may not look into are not listed; an empty list means none was found.
+    """
+    try:
+        target = os.path.realpath(device)
+    except OSError:
+        return []
+    holders: list[str] = []
+    for entry in proc.iterdir() if proc.is_dir() else ():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fds = list((entry / "fd").iterdir())
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(fd) != target:
+                    continue
+            except OSError:
+                continue
+            try:
+                command = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+            except OSError:
+                command = "?"
+            holders.append(f"pid {entry.name} ({command or '?'})")
+            break
+    return holders
+
+
+def _in_use(url: str) -> TransportError:
+    holders = port_holders(url)
+    held_by = "; ".join(holders) if holders else "another process (not visible to this user)"
+    return TransportError(
+        f"serial port {url!r} is in use by {held_by}: only one program may drive the bus. "
+        "Stop it first (another wormd: systemctl stop wormd)."
+    )
+
+
 def open_serial(
     url: str, options: SerialOptions | None = None, opener: Opener | None = None
 ) -> serial.SerialBase:
     """Open ``url`` (a device path, a /dev/pts path or a pyserial URL) in non-blocking mode,
-    with ``opener`` if given (a backend's, for a URL of its scheme), else with pyserial."""
+    with ``opener`` if given (a backend's, for a URL of its scheme), else with pyserial.
+
+    A device is opened exclusively (``flock``): a second program that opens it, wormd or
+    another, gets a TransportError naming the process that holds it.
+    """
     opts = options or SerialOptions()
     try:
         port = (
             opener()
             if opener is not None
-            else serial.serial_for_url(url, baudrate=opts.baud, timeout=0)
+            else serial.serial_for_url(url, baudrate=opts.baud, timeout=0, exclusive=True)
         )
-    except (serial.SerialException, ValueError, OSError) as exc:
+    except serial.SerialException as exc:
+        if "exclusively lock" in str(exc):
+            raise _in_use(url) from exc
+        raise TransportError(
+            f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
+            "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user is in "
+            "the dialout group."
+        ) from exc
+    except (ValueError, OSError) as exc:
         raise TransportError(
             f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
             "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user is in "

@@ -11,7 +11,7 @@ import pytest
 import serial
 import structlog
 
-from controller.bus.transport import SerialOptions, SerialTransport, open_serial
+from controller.bus.transport import SerialOptions, SerialTransport, open_serial, port_holders
 from wormcore.errors import TransportError
 
 
@@ -115,3 +115,28 @@ def test_port_without_fileno_uses_a_thread_and_never_blocks_the_loop():
         transport.close()
 
     asyncio.run(go())
+
+
+def test_a_second_open_of_a_device_is_refused_naming_who_holds_it(pty_pair):
+    _master, device = pty_pair
+    first = open_serial(device)
+    try:
+        with pytest.raises(TransportError) as refused:
+            open_serial(device)
+        message = str(refused.value)
+        assert f"serial port {device!r} is in use by pid {os.getpid()} (" in message
+        assert "only one program may drive the bus" in message
+    finally:
+        first.close()
+    open_serial(device).close()  # released with the port: the next one opens it
+
+
+def test_port_holders_lists_the_processes_with_the_device_open(pty_pair, tmp_path):
+    _master, device = pty_pair  # the fixture holds the slave end open
+    assert any(h.startswith(f"pid {os.getpid()} (") for h in port_holders(device))
+    unopened = tmp_path / "ttyNOBODY"
+    unopened.write_bytes(b"")
+    assert port_holders(str(unopened)) == []
+    with open(unopened, "rb"):
+        assert port_holders(str(unopened)) == [port_holders(device)[0]]
+    assert port_holders(device, proc=tmp_path / "no-proc") == []

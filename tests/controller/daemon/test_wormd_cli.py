@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import tempfile
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from controller.bus.transport import open_serial
 from controller.daemon import main as daemon
 from controller.tools.wormctl import request_sync, wait_for_daemon
 
@@ -113,3 +115,27 @@ def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir, processes):
     lines = [json.loads(line.split(">", 1)[1]) for line in out.splitlines() if line[:1] == "<"]
     assert any(rec["event"] == "ready" for rec in lines)  # JSON lines off a terminal
     assert any(rec["event"] == "loop" for rec in lines)  # the summary line per second
+
+
+def test_a_port_another_program_drives_is_exit_1_naming_it(short_dir, capsys):
+    master, slave = os.openpty()
+    device = os.ttyname(slave)
+    holder = open_serial(device)  # as a first wormd would hold it
+    try:
+        status = daemon.main(
+            [
+                "--port",
+                device,
+                "--socket",
+                str(short_dir / "s.sock"),
+                "--state-dir",
+                str(short_dir / "state"),
+            ]
+        )
+    finally:
+        holder.close()
+        os.close(master)
+        os.close(slave)
+    assert status == 1
+    err = capsys.readouterr().err
+    assert f"is in use by pid {os.getpid()} (" in err and "only one program" in err
