@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install wormd on a Debian-like robot computer: user, venv, config, systemd unit, udev rule.
 #
-# On the real system (as root): creates the system user wormd (group dialout), a venv in
+# On the real system (as root): creates the system user wormd (group wormd), a venv in
 # /opt/wormd/venv with the project pip-installed, /etc/wormd/wormd.yaml (never overwriting an
 # existing one), the unit and the udev rule; reloads udev and systemd and enables wormd.
 #
@@ -24,7 +24,7 @@ readonly RULES_NAME=99-wormd-rs485.rules
 
 usage() {
     cat <<EOF
-usage: $PROG [--root DIR] [--dry-run] [--no-venv] [--start] [SOURCE]
+usage: $PROG [--root DIR] [--dry-run] [--no-venv] [--start] [--adapter-serial SERIAL] [SOURCE]
 
 Install wormd from SOURCE (a checkout of the project; default: the repository this script is
 in) as the systemd service $UNIT_NAME.
@@ -34,6 +34,10 @@ in) as the systemd service $UNIT_NAME.
   --dry-run    print every step, change nothing (needs no root)
   --no-venv    do not create $VENV or pip-install the project (e.g. already done)
   --start      also (re)start the service (default: enable only, it starts at next boot)
+  --adapter-serial SERIAL
+               the USB-RS485 adapter's serial number, which the udev rule pins (find it:
+               udevadm info --attribute-walk --name=/dev/ttyUSB0 | grep serial); without it
+               the installed rule matches no adapter until you set it
   -h, --help   this text
 
 Environment: PYTHON (default python3, >= 3.11) makes the venv; pip honours its usual
@@ -89,6 +93,8 @@ root=${DESTDIR:-}
 dry_run=0
 make_venv=1
 start=0
+adapter_serial=
+adapter_serial_given=0
 source_dir=
 
 while (($# > 0)); do
@@ -106,6 +112,16 @@ while (($# > 0)); do
     --dry-run) dry_run=1 ;;
     --no-venv) make_venv=0 ;;
     --start) start=1 ;;
+    --adapter-serial)
+        (($# >= 2)) || usage_error "--adapter-serial needs the adapter's serial number"
+        adapter_serial=$2
+        adapter_serial_given=1
+        shift
+        ;;
+    --adapter-serial=*)
+        adapter_serial=${1#--adapter-serial=}
+        adapter_serial_given=1
+        ;;
     -*) usage_error "unknown option $1" ;;
     *)
         [[ -z $source_dir ]] || usage_error "only one SOURCE directory, got '$source_dir' and '$1'"
@@ -114,6 +130,10 @@ while (($# > 0)); do
     esac
     shift
 done
+
+if [[ $adapter_serial_given == 1 && ! $adapter_serial =~ ^[A-Za-z0-9._-]+$ ]]; then
+    usage_error "--adapter-serial takes letters, digits, '.', '_' and '-', got '$adapter_serial'"
+fi
 
 # A root of "/" is the real system; a relative one is taken from here.
 root=${root%/}
@@ -157,12 +177,11 @@ fi
 
 say "installing wormd from $source_dir into ${root:-/}"
 
-# --- user: system account, no login, in dialout for the adapter --------------------------------
+# --- user: system account, no login; the udev rule gives it the adapter's node ---------------
 if getent passwd "$USER_NAME" >/dev/null 2>&1 && [[ -z $root ]]; then
-    run_system usermod --append --groups dialout "$USER_NAME"
+    say "user $USER_NAME exists"
 else
-    getent group dialout >/dev/null 2>&1 || [[ -n $root ]] || run_system groupadd --system dialout
-    run_system useradd --system --user-group --groups dialout \
+    run_system useradd --system --user-group \
         --home-dir "$STATE_DIR" --no-create-home --shell /usr/sbin/nologin \
         --comment "wormd robot daemon" "$USER_NAME"
 fi
@@ -206,7 +225,24 @@ fi
 # --- unit and udev rule (ours: always replaced; local changes belong in drop-ins) -------------
 run install -d -m 0755 "$root$UNIT_DIR" "$root$RULES_DIR"
 run install -m 0644 "$unit_src" "$root$UNIT_DIR/$UNIT_NAME"
-run install -m 0644 "$rules_src" "$root$RULES_DIR/$RULES_NAME"
+if [[ -n $adapter_serial && $dry_run == 1 ]]; then
+    run install -m 0644 "$rules_src" "$root$RULES_DIR/$RULES_NAME"
+    say "(with ATTRS{serial}==\"$adapter_serial\" in place of SET-ADAPTER-SERIAL)"
+elif [[ -n $adapter_serial ]]; then
+    rules_pinned=$(mktemp)
+    trap 'rm -f -- "$rules_pinned"' EXIT
+    sed -e "s/ATTRS{serial}==\"SET-ADAPTER-SERIAL\"/ATTRS{serial}==\"$adapter_serial\"/" \
+        -- "$rules_src" >"$rules_pinned"
+    grep -qF "ATTRS{serial}==\"$adapter_serial\"" -- "$rules_pinned" ||
+        die "$rules_src has no SET-ADAPTER-SERIAL placeholder to pin the adapter with"
+    run install -m 0644 "$rules_pinned" "$root$RULES_DIR/$RULES_NAME"
+    say "the udev rule pins the adapter with serial number $adapter_serial"
+else
+    run install -m 0644 "$rules_src" "$root$RULES_DIR/$RULES_NAME"
+    say "warning: the udev rule matches no adapter until its serial number is set: plug the" \
+        "adapter in, read it (udevadm info --attribute-walk --name=/dev/ttyUSB0 | grep serial)" \
+        "and rerun with --adapter-serial SERIAL, or edit $RULES_DIR/$RULES_NAME"
+fi
 
 # --- tell udev and systemd ----------------------------------------------------------------------
 run_system udevadm control --reload-rules

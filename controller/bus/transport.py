@@ -129,19 +129,14 @@ def open_serial(
             if opener is not None
             else serial.serial_for_url(url, baudrate=opts.baud, timeout=0, exclusive=True)
         )
-    except serial.SerialException as exc:
-        if "exclusively lock" in str(exc):
+    except (serial.SerialException, ValueError, OSError) as exc:
+        if isinstance(exc, serial.SerialException) and "exclusively lock" in str(exc):
             raise _in_use(url) from exc
         raise TransportError(
             f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
-            "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user is in "
-            "the dialout group."
-        ) from exc
-    except (ValueError, OSError) as exc:
-        raise TransportError(
-            f"cannot open serial port {url!r} at {opts.baud} baud: {exc}. Check the device path "
-            "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user is in "
-            "the dialout group."
+            "(ls /dev/serial/by-id/), that the adapter is plugged in, and that this user may "
+            "open it (ls -l: a plain ttyUSB is the dialout group's, /dev/wormd-rs485 user "
+            "wormd's)."
         ) from exc
     if opts.rs485:
         try:

@@ -132,7 +132,9 @@ def test_install_into_a_root_prefix(source, root):
     assert not (root / "opt").exists()  # --no-venv
     # The steps that need the real system are printed for the target, not run.
     out = done.stdout
-    assert "on the target, run: useradd --system --user-group --groups dialout" in out
+    assert "on the target, run: useradd --system --user-group --home-dir" in out
+    assert "dialout" not in out
+    assert "the udev rule matches no adapter until its serial number is set" in out
     assert "--home-dir /var/lib/wormd --no-create-home --shell /usr/sbin/nologin" in out
     assert "on the target, run: chown root:wormd /etc/wormd/wormd.yaml" in out
     assert "on the target, run: udevadm control --reload-rules" in out
@@ -256,3 +258,22 @@ def test_a_project_without_the_wormd_script_fails_clearly(source, root, fake_pyt
         "install.sh: /opt/wormd/venv/bin/wormd was not installed: "
         "the project must declare a wormd console script"
     ]
+
+
+def test_the_adapter_serial_is_pinned_in_the_installed_rule(source, root):
+    done = run("--root", root, "--no-venv", "--adapter-serial", "A50285BI", source)
+    assert done.returncode == 0, done.stderr
+    shipped = (source / "deploy/99-wormd-rs485.rules").read_text()
+    installed = (root / "etc/udev/rules.d/99-wormd-rs485.rules").read_text()
+    assert 'ATTRS{serial}=="SET-ADAPTER-SERIAL"' in shipped
+    assert installed == shipped.replace(
+        'ATTRS{serial}=="SET-ADAPTER-SERIAL"', 'ATTRS{serial}=="A50285BI"'
+    )
+    assert "pins the adapter with serial number A50285BI" in done.stdout
+
+
+@pytest.mark.parametrize("serial", ["a b", 'x"y', "", "a/b"])
+def test_a_serial_that_cannot_be_matched_is_refused(source, root, serial):
+    done = run("--root", root, "--no-venv", "--adapter-serial", serial, source)
+    assert done.returncode == 2
+    assert "--adapter-serial" in done.stderr and not root.exists()

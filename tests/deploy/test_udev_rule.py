@@ -92,22 +92,26 @@ def test_every_key_and_operator_is_known(rules):
             assert (attr is not None) == (key in KEYS_WITH_ATTRIBUTE), f"{key}{{{attr}}}"
 
 
-def test_adapters_get_the_symlink_group_and_mode(rules):
+def test_one_adapter_pinned_by_serial_gets_the_symlink_owner_and_mode(rules):
     symlink_rules = [rule for rule in rules if "SYMLINK" in fields(rule, ASSIGN_OPS)]
-    adapters = set()
-    for rule in symlink_rules:
-        matches, assigns = fields(rule, MATCH_OPS), fields(rule, ASSIGN_OPS)
-        assert matches["SUBSYSTEM"] == "tty"
-        assert re.fullmatch(r"[0-9a-f]{4}", matches["ATTRS{idVendor}"])
-        assert re.fullmatch(r"[0-9a-f]{4}", matches["ATTRS{idProduct}"])
-        adapters.add((matches["ATTRS{idVendor}"], matches["ATTRS{idProduct}"]))
-        assert assigns["SYMLINK"] == "wormd-rs485"
-        assert [op for key, _, op, _ in rule if key == "SYMLINK"] == ["+="]  # keep other links
-        assert assigns["GROUP"] == "dialout"
-        assert assigns["MODE"] == "0660"
-        assert assigns["TAG"] == "systemd"  # makes the device unit wormd.service waits for
-        assert assigns["ENV{ID_MM_DEVICE_IGNORE}"] == "1"
-    assert adapters == {("0403", "6001"), ("1a86", "7523")}
+    [rule] = symlink_rules  # one adapter: no line that matches any adapter of a make
+    matches, assigns = fields(rule, MATCH_OPS), fields(rule, ASSIGN_OPS)
+    assert matches["SUBSYSTEM"] == "tty"
+    assert (matches["ATTRS{idVendor}"], matches["ATTRS{idProduct}"]) == ("0403", "6001")
+    # pinned by the adapter's serial number; the shipped placeholder matches no real adapter
+    # until install.sh --adapter-serial (or the user) sets it
+    assert matches["ATTRS{serial}"] == "SET-ADAPTER-SERIAL"
+    assert assigns["SYMLINK"] == "wormd-rs485"
+    assert [op for key, _, op, _ in rule if key == "SYMLINK"] == ["+="]  # keep other links
+    assert (assigns["OWNER"], assigns["GROUP"], assigns["MODE"]) == ("wormd", "wormd", "0600")
+    assert assigns["TAG"] == "systemd"  # makes the device unit wormd.service waits for
+    assert assigns["ENV{ID_MM_DEVICE_IGNORE}"] == "1"
+
+
+def test_the_rule_says_how_to_find_the_serial_number():
+    text = RULES.read_text()
+    assert "udevadm info --attribute-walk --name=/dev/ttyUSB0" in text
+    assert "--adapter-serial" in text
 
 
 def test_ftdi_latency_timer_is_one_ms(rules):

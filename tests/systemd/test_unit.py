@@ -103,7 +103,8 @@ def test_exec_start_matches_the_directories(unit):
 def test_identity_and_devices(unit):
     assert one(unit, "Service", "User") == "wormd"
     assert one(unit, "Service", "Group") == "wormd"
-    assert "dialout" in " ".join(unit["Service"]["SupplementaryGroups"]).split()
+    # the adapter node is wormd's (the udev rule): no group that opens other serial nodes
+    assert "SupplementaryGroups" not in unit["Service"]
     assert one(unit, "Service", "DevicePolicy") == "closed"
     assert unit["Service"]["DeviceAllow"] == ["/dev/wormd-rs485 rw", "char-ttyUSB rw"]
     port = dict(zip(EXEC_START.split()[1::2], EXEC_START.split()[2::2], strict=True))["--port"]
