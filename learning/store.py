@@ -42,7 +42,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
+import stat
 import tempfile
 import zipfile
 import zlib
@@ -67,6 +69,13 @@ _ARRAY_PREFIX = "array."
 _FIXED_MEMBERS = ("greedy_cycle", "greedy_cycle_deg", "greedy_path", "trial_rewards")
 
 AnyArray = npt.NDArray[Any]
+
+#: The largest policy or gait file read (a six-segment policy is about 2 MB).
+MAX_FILE_BYTES = 64 * 1024 * 1024
+#: The largest a member of the archive may be once decompressed (checked before it is).
+MAX_MEMBER_BYTES = 256 * 1024 * 1024
+#: Permission bits of a written file, before the umask: the daemon's group may read it.
+FILE_MODE = 0o640
 
 
 class PolicyFileError(WormdError):
@@ -226,7 +235,7 @@ def _write(path: Path, mdp: GaitMDP, meta: dict[str, Any], arrays: dict[str, Any
         with os.fdopen(fd, "wb") as handle:
             np.savez_compressed(handle, allow_pickle=False, **members)
             handle.flush()
-            os.fchmod(handle.fileno(), 0o666 & ~_umask())  # mkstemp makes it 0600
+            os.fchmod(handle.fileno(), FILE_MODE & ~_umask())  # mkstemp makes it 0600
             os.fsync(handle.fileno())
         os.replace(tmp_name, path)
         _fsync_directory(path.parent)
@@ -249,15 +258,94 @@ def load(path: str | os.PathLike[str], mdp: GaitMDP | None = None) -> StoredPoli
     return stored
 
 
-def _read(file: Path) -> tuple[dict[str, Any], dict[str, AnyArray]]:
-    if not file.exists():
-        raise PolicyFileMissingError(f"policy file {file} does not exist")
+def _kind_of(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISLNK, "a symbolic link"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISDIR, "a directory"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _open_regular(file: Path) -> int:
+    """A descriptor of ``file`` if it is a regular file within :data:`MAX_FILE_BYTES`.
+
+    Opened without following a symbolic link and without blocking (a FIFO would hang the
+    reader), then checked on the descriptor, so the file cannot be swapped in between.
+    """
     try:
-        archive = np.load(file, allow_pickle=False)
-        if not isinstance(archive, np.lib.npyio.NpzFile):
-            raise PolicyFileError(f"{file} holds a single .npy array, not a policy file")
-        with archive:
-            members = {name: archive[name] for name in archive.files}
+        fd = os.open(file, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise PolicyFileMissingError(f"policy file {file} does not exist") from None
+    except OSError as exc:
+        try:
+            mode = os.lstat(file).st_mode
+        except OSError:
+            mode = 0
+        if stat.S_ISLNK(mode):
+            raise PolicyFileError(
+                f"{file} is a symbolic link: only regular files are read"
+            ) from exc
+        raise PolicyFileError(f"{file} cannot be opened: {_reason(exc)}") from exc
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise PolicyFileError(
+                f"{file} is {_kind_of(info.st_mode)}: only regular files are read"
+            )
+        if info.st_size > MAX_FILE_BYTES:
+            raise PolicyFileError(
+                f"{file} has {info.st_size} bytes, more than a policy file may "
+                f"({MAX_FILE_BYTES}); it is not one of wormd's"
+            )
+        os.set_blocking(fd, True)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def _check_members(file: Path, handle: Any) -> None:
+    """Refuse an archive whose members would decompress beyond :data:`MAX_MEMBER_BYTES`
+    each or :data:`MAX_FILE_BYTES` x 16 in all, from the sizes its directory states (zipfile
+    also stops reading a member at its stated size)."""
+    if not zipfile.is_zipfile(handle):  # not an archive: np.load says what it is
+        handle.seek(0)
+        return
+    handle.seek(0)
+    with zipfile.ZipFile(handle) as archive:
+        infos = archive.infolist()
+    total = 0
+    for info in infos:
+        if info.file_size > MAX_MEMBER_BYTES:
+            raise PolicyFileError(
+                f"{file}: member {info.filename} would decompress to {info.file_size} bytes, "
+                f"more than a policy file holds ({MAX_MEMBER_BYTES}); not loaded"
+            )
+        total += info.file_size
+    if total > 16 * MAX_FILE_BYTES:
+        raise PolicyFileError(
+            f"{file} would decompress to {total} bytes in all, more than a policy file holds; "
+            "not loaded"
+        )
+    handle.seek(0)
+
+
+def _read(file: Path) -> tuple[dict[str, Any], dict[str, AnyArray]]:
+    fd = _open_regular(file)
+    try:
+        with os.fdopen(fd, "rb") as handle:
+            _check_members(file, handle)
+            archive = np.load(handle, allow_pickle=False)
+            if not isinstance(archive, np.lib.npyio.NpzFile):
+                raise PolicyFileError(f"{file} holds a single .npy array, not a policy file")
+            with archive:
+                members = {name: archive[name] for name in archive.files}
     except PolicyFileError:
         raise
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
@@ -316,6 +404,15 @@ def _parse(file: Path, meta: dict[str, Any], members: dict[str, AnyArray]) -> St
             extra=dict(meta["extra"]),
             version=int(meta["version"]),
         )
+        numbers = [*stored.levels_deg, stored.rest_deg, stored.wall_s]
+        if not all(math.isfinite(x) for x in numbers):
+            raise ValueError(f"levels, rest angle and wall time must be finite, got {numbers}")
+        if abs(max(stored.levels_deg, default=0.0)) > 360.0 or abs(stored.rest_deg) > 360.0:
+            raise ValueError(f"angle levels beyond a turn: {list(stored.levels_deg)}")
+        for name in ("greedy_cycle_deg", "trial_rewards"):
+            values = members.get(name)
+            if values is not None and values.dtype.kind == "f" and not np.isfinite(values).all():
+                raise ValueError(f"{name} holds values that are not finite")
         own = stored.make_mdp()  # validates working and levels; computes no outcomes
         for state in stored.greedy_cycle + stored.greedy_path:
             own.levels_of(state)

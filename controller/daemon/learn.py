@@ -28,6 +28,7 @@ from typing import Any
 
 import structlog
 
+from controller.daemon.state import REST_DEG
 from learning.baselines import baselines
 from learning.learners import train
 from learning.mdp import GaitMDP
@@ -36,7 +37,7 @@ from learning.runs import TrainConfig, recommended_parallel_episodes
 from learning.store import load, save_result
 from learning.warm import WARM_SIGMA_INIT, follow_cycle, gait_policy, project_policy
 from wormcore.gaits import Gait
-from wormcore.params import RobotParams
+from wormcore.params import PAPER_LEVELS_DEG, RobotParams
 
 log = structlog.get_logger(__name__)
 
@@ -424,11 +425,22 @@ def load_stored_gaits(
     if not state_dir.is_dir():
         return gaits, refined, problems
     for stale in state_dir.glob(".*.npz.*.tmp"):  # a write killed before its rename
-        log.warning("stale_temporary_removed", file=str(stale))
-        stale.unlink(missing_ok=True)
+        try:
+            stale.unlink(missing_ok=True)
+        except OSError as exc:  # a read-only state directory: report it, start anyway
+            problems.append({"file": str(stale), "error": f"stale temporary not removed: {exc}"})
+            log.error("stale_temporary_not_removed", file=str(stale), error=str(exc))
+        else:
+            log.warning("stale_temporary_removed", file=str(stale))
     for path in sorted(state_dir.glob("*.npz")):
         try:
             stored = load(path)
+            if tuple(stored.levels_deg) != PAPER_LEVELS_DEG or stored.rest_deg != REST_DEG:
+                raise ValueError(
+                    f"learned on angle levels {list(stored.levels_deg)} deg (rest "
+                    f"{stored.rest_deg:g}); this daemon walks {list(PAPER_LEVELS_DEG)} (rest "
+                    f"{REST_DEG:g})"
+                )
             mdp = GaitMDP(params, stored.working, stored.levels_deg, stored.rest_deg)
             mismatches = stored.mismatches(mdp)
             if mismatches:

@@ -287,3 +287,70 @@ def test_a_writer_killed_with_sigkill_mid_write_leaves_a_good_file(tmp_path):
         assert stored.kind == "gait" and (stored.name or "").startswith("gait-")
     leftovers = [p.name for p in tmp_path.iterdir() if p.name != path.name]
     assert all(name.endswith(".tmp") for name in leftovers)  # at most the killed write's temp
+
+
+def _resealed(saved, dst, change_meta):
+    """Copy an archive with its meta edited and the checksum recomputed (a forged file)."""
+
+    def edit(meta):
+        change_meta(meta)
+        meta.pop("checksum")
+        with np.load(saved) as archive:
+            members = {n: archive[n] for n in archive.files if n != "meta"}
+        meta["checksum"] = store._checksum(meta, members)
+
+    return _rewrite(saved, dst, change_meta=edit)
+
+
+@pytest.mark.parametrize("levels", [[0.0, float("nan"), 40.0], [0.0, 1e9, 2e9]])
+def test_levels_that_are_not_angles_are_refused_even_with_a_valid_checksum(saved, tmp_path, levels):
+    def forge(meta):
+        meta["levels_deg"] = levels[: len(meta["levels_deg"])] + meta["levels_deg"][len(levels) :]
+
+    with pytest.raises(PolicyFileError, match="malformed record"):
+        load(_resealed(saved, tmp_path / "forged.npz", forge))
+
+
+@pytest.mark.timeout(10)
+def test_a_fifo_named_like_a_gait_file_is_refused_without_waiting(tmp_path):
+    fifo = tmp_path / "learned-012.npz"
+    os.mkfifo(fifo)
+    started = time.monotonic()
+    with pytest.raises(PolicyFileError, match="is a FIFO: only regular files are read"):
+        load(fifo)
+    assert time.monotonic() - started < 2.0
+
+
+def test_a_symlink_and_a_directory_are_refused(saved, tmp_path):
+    link = tmp_path / "learned-link.npz"
+    link.symlink_to(saved)
+    with pytest.raises(PolicyFileError, match="is a symbolic link: only regular files"):
+        load(link)
+    folder = tmp_path / "learned-dir.npz"
+    folder.mkdir()
+    with pytest.raises(PolicyFileError, match="is a directory: only regular files"):
+        load(folder)
+
+
+def test_oversized_files_and_members_are_refused_before_loading(saved, monkeypatch):
+    monkeypatch.setattr(store, "MAX_FILE_BYTES", saved.stat().st_size - 1)
+    with pytest.raises(PolicyFileError, match="more than a policy file may"):
+        load(saved)
+    monkeypatch.setattr(store, "MAX_FILE_BYTES", 1 << 30)
+    with zipfile.ZipFile(saved) as archive:
+        largest = max(info.file_size for info in archive.infolist())
+    monkeypatch.setattr(store, "MAX_MEMBER_BYTES", largest - 1)
+    loaded: list[object] = []
+    monkeypatch.setattr(store.np, "load", lambda *a, **k: loaded.append(a))
+    with pytest.raises(PolicyFileError, match="would decompress to"):
+        load(saved)
+    assert loaded == []  # refused from the archive's directory, nothing decompressed
+
+
+def test_a_written_file_is_group_readable_and_no_more(tmp_path, three, result):
+    old = os.umask(0o002)
+    try:
+        path = save_result(tmp_path / "mode.npz", three, result)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o640
