@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import enum
 import functools
+import math
 import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -142,6 +143,8 @@ class Register:
 
     def to_raw(self, value: float) -> int:
         """The register's integer for ``value`` in the register's unit (rounded to nearest)."""
+        if not math.isfinite(value):
+            raise ProtocolError(f"{self.name}: {value} {self.unit.value} is not a finite number")
         raw = round(value / _SCALE[self.unit])
         low, high = self.raw_range()
         if not low <= raw <= high:
