@@ -338,7 +338,7 @@ def test_fake_header_in_junk_does_not_hide_the_next_packet():
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
 def test_a_value_that_is_not_finite_is_refused_as_a_protocol_error(value):
-    with pytest.raises(p.ProtocolError, match="is not a finite number"):
+    with pytest.raises(ProtocolError, match="is not a finite number"):
         p.REGISTER["goal_position"].to_raw(value)
-    with pytest.raises(p.ProtocolError, match="goal_position: .* is not a finite number"):
+    with pytest.raises(ProtocolError, match=r"goal_position: .* is not a finite number"):
         p.goal_positions({1: 10.0, 2: value})
