@@ -341,7 +341,7 @@ def test_oversized_files_and_members_are_refused_before_loading(saved, monkeypat
         largest = max(info.file_size for info in archive.infolist())
     monkeypatch.setattr(store, "MAX_MEMBER_BYTES", largest - 1)
     loaded: list[object] = []
-    monkeypatch.setattr(store.np, "load", lambda *a, **k: loaded.append(a))
+    monkeypatch.setattr(np, "load", lambda *a, **k: loaded.append(a))
     with pytest.raises(PolicyFileError, match="would decompress to"):
         load(saved)
     assert loaded == []  # refused from the archive's directory, nothing decompressed
