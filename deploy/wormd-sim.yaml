@@ -85,6 +85,8 @@ socket:
   path: null                    # the API's Unix socket; null: the daemon's default
   mode: 0660                    # socket file permissions, octal (YAML reads 0660 as 432; or "0660")
   max_clients: 64               # connections served at once
+  max_clients_per_uid: 16       # connections one user may hold (an estop always gets through)
+  idle_timeout_s: 60.0          # a client not watching and silent this long is disconnected
   watch_queue_lines: 256        # a watcher that falls this many lines behind is dropped
   telemetry_hz: 10.0            # telemetry lines per second to watchers
 

@@ -4,7 +4,9 @@ Each command (``controller.tools.wormctl`` has their arguments) is checked here,
 argument, and refused here when the robot's state does not allow it; what it does to the robot
 is a transition of the runtime's state machine, asked through :class:`Robot` (the narrow part of
 the runtime the handlers see). While the bus is lost, the commands that need the servos are
-refused (``BUS_COMMANDS``); an estop is kept and carried out as soon as the bus is back.
+refused (``BUS_COMMANDS``); an estop is kept and carried out as soon as the bus is back. An
+estop latches (:class:`~controller.daemon.latch.EstopLatch`): until ``arm``, the commands that
+could turn torque on (``LATCHED_REFUSED``) are refused with ``estopped``.
 
 Every error is a :class:`~wormcore.wire.CommandError` with a :class:`~wormcore.wire.ErrorCode`.
 """
@@ -18,6 +20,7 @@ import structlog
 
 from controller.daemon.config import GaitConfig, RelearnConfig
 from controller.daemon.faults import StepFaults
+from controller.daemon.latch import EstopLatch
 from controller.daemon.learn import (
     DEFAULT_BUDGET_S,
     DEFAULT_STEPS,
@@ -37,12 +40,25 @@ from wormcore.wire import CommandError, ErrorCode
 log = structlog.get_logger(LOGGER)
 
 #: The socket commands, in the order the server lists them.
-COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault", "health")
+COMMANDS = (
+    "status",
+    "walk",
+    "stop",
+    "estop",
+    "arm",
+    "relax",
+    "gaits",
+    "learn",
+    "fault",
+    "health",
+)
 #: Commands that need the servos: refused while the bus is lost (estop is remembered).
 BUS_COMMANDS = ("walk", "relax", "estop", "health")
 #: Commands that only read or arrange (a step fault waits for its step): they leave a held
 #: lockstep clock standing.
-CLOCK_QUERIES = frozenset({"status", "gaits", "fault"})
+CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm"})
+#: Commands refused while the estop is latched (``estopped``, until ``arm``).
+LATCHED_REFUSED = frozenset({"walk", "relax", "learn", "health"})
 
 Args = dict[str, Any]
 
@@ -69,8 +85,13 @@ class Robot(Protocol):
     def stop(self) -> bool:
         """Finish the step, then hold; False if the robot was not walking."""
 
-    async def estop(self) -> None: ...
+    async def estop(self) -> None:
+        """Latch the estop (at once), then torque off on every servo."""
+
     def estop_while_lost(self) -> None: ...
+    def arm(self) -> bool:
+        """Clear the estop latch (torque stays off); False if it was not latched."""
+
     async def relax(self) -> None: ...
     async def clear_failures(self, segment: int | None) -> list[int]: ...
 
@@ -101,6 +122,7 @@ class CommandHandlers:
         link: BusLink,
         relearn: RelearnSupervisor,
         faults: StepFaults,
+        latch: EstopLatch,
         gait: GaitConfig,
         relearn_settings: RelearnConfig,
         servo_map: ServoMap,
@@ -112,6 +134,7 @@ class CommandHandlers:
         self._link = link
         self._relearn = relearn
         self._faults = faults
+        self._latch = latch
         self._gait = gait
         self._relearn_settings = relearn_settings
         self._servo_map = servo_map
@@ -122,6 +145,7 @@ class CommandHandlers:
             "walk": self.walk,
             "stop": self.stop,
             "estop": self.estop,
+            "arm": self.arm,
             "relax": self.relax,
             "gaits": self.gaits,
             "learn": self.learn,
@@ -133,6 +157,9 @@ class CommandHandlers:
         handler = self._handlers.get(cmd)
         if handler is None:
             raise CommandError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {cmd!r}")
+        if cmd in LATCHED_REFUSED and self._latch.latched:
+            log.warning("refused_estopped", cmd=cmd)
+            raise self._latch.refusal(cmd)
         if self._link.lost and cmd in BUS_COMMANDS:
             raise self._bus_refusal(cmd)
         if cmd not in CLOCK_QUERIES:
@@ -213,7 +240,23 @@ class CommandHandlers:
     async def estop(self, args: Args) -> dict[str, Any]:
         check_args(args, {})
         await self._robot.estop()
-        return {"state": self._robot.state.value, "torque": "off"}
+        return {
+            "state": self._robot.state.value,
+            "torque": "off",
+            "latched": True,
+            "detail": "torque off on every servo; latched until `wormctl arm`",
+        }
+
+    async def arm(self, args: Args) -> dict[str, Any]:
+        """Clear the estop latch; the torque stays off until walk or relax."""
+        check_args(args, {})
+        was = self._robot.arm()
+        detail = (
+            "re-armed: the estop latch is cleared; torque stays off until walk or relax"
+            if was
+            else "not estopped: nothing to re-arm"
+        )
+        return {"state": self._robot.state.value, "was_latched": was, "detail": detail}
 
     async def relax(self, args: Args) -> dict[str, Any]:
         check_args(args, {})

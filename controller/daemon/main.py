@@ -13,14 +13,17 @@ only one and its config is sound:
    builds from the ``robot`` and ``sim`` sections of the config), and the fault injector of the
    simulator if there is one (the backend's, or a separate simulator's ``sim.control_socket``);
 5. the runtime (``controller.daemon.runtime``): torque on, every servo read, then the control loop;
-   READY=1 to systemd once the loop has run its first cycle.
+   READY=1 to systemd once the loop has run its first cycle. An estop latch file in the runtime
+   directory (the socket's, ``estop``; see ``controller.daemon.latch``): torque off instead,
+   state ``estop`` until ``wormctl arm``.
 
 SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
 ``safety.on_shutdown`` (hold: torque stays on and the gripping segments keep gripping; relax:
-torque off), the socket is removed, exit 0. A port that cannot be opened at start ends the
-daemon with exit 1. A port lost later (the adapter unplugged) does not: the runtime holds, reopens
-it every ``bus.reconnect_interval_s`` and reports it (status, STATUS=), and only after
-``bus.lost_exit_s`` (if > 0) does the daemon give up with exit 1, for systemd to restart it.
+torque off; an estopped daemon: torque off whatever it says), the socket is removed, exit 0. A
+port that cannot be opened at start ends the daemon with exit 1. A port lost later (the adapter
+unplugged) does not: the runtime holds, reopens it every ``bus.reconnect_interval_s`` and
+reports it (status, STATUS=), and only after ``bus.lost_exit_s`` (if > 0) does the daemon give
+up with exit 1, for systemd to restart it.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from controller.bus.backends import BACKENDS, Backend, FaultInjector, backend_fo
 from controller.bus.bus import Bus
 from controller.bus.transport import Opener, SerialOptions, SerialTransport
 from controller.daemon.config import Config, backend_context, load_config, with_overrides
+from controller.daemon.latch import EstopLatch, latch_path
 from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime
@@ -98,6 +102,8 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
         mode=config.socket.mode,
         max_clients=config.socket.max_clients,
         watch_queue_lines=config.socket.watch_queue_lines,
+        max_clients_per_uid=config.socket.max_clients_per_uid,
+        idle_timeout_s=config.socket.idle_timeout_s,
     )
     await server.start()
     transport = None
@@ -130,6 +136,7 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             notifier=notifier,
             publish=server.publish,
             injector=injector,
+            latch=EstopLatch(latch_path(path.parent)),  # the runtime directory: /run/wormd
         )
         await runtime.start()
         for signum in (signal.SIGTERM, signal.SIGINT):
@@ -138,7 +145,11 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
         ready = asyncio.create_task(runtime.ready.wait())
         await asyncio.wait({loop_task, ready}, return_when=asyncio.FIRST_COMPLETED)
         if runtime.ready.is_set():
-            notifier.ready(f"walking ready: {config.robot.segments} segments on {port}")
+            notifier.ready(
+                runtime.latch.status_text()
+                if runtime.latch.latched
+                else f"walking ready: {config.robot.segments} segments on {port}"
+            )
             log.info(
                 "ready",
                 port=port,

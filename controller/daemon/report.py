@@ -17,6 +17,7 @@ import structlog
 
 from controller.bus.bus import Bus
 from controller.daemon.faults import StepFaults
+from controller.daemon.latch import EstopLatch
 from controller.daemon.link import BusLink
 from controller.daemon.relearn import RelearnSupervisor
 from controller.daemon.sdnotify import Notifier
@@ -94,6 +95,7 @@ class Report:
         link: BusLink,
         relearn: RelearnSupervisor,
         faults: StepFaults,
+        latch: EstopLatch,
         wire_time_s: float,
         telemetry_hz: float,
         summary_interval_s: float,
@@ -107,6 +109,7 @@ class Report:
         self._link = link
         self._relearn = relearn
         self._faults = faults
+        self._latch = latch
         self._wire_time_s = wire_time_s
         self._telemetry_hz = telemetry_hz
         self._summary_interval_s = summary_interval_s
@@ -152,6 +155,7 @@ class Report:
                 "segment_phases": snap.segment_phases,
             },
             "torque": "on" if snap.torque_on else "off",
+            "estop": self._latch.as_dict(),
             "learning": None if relearn.learn_job is None else relearn.learn_job.as_dict(),
             "failures": snap.failures,
             "step_end_cycles": list(snap.step_end_cycles),
@@ -223,6 +227,8 @@ class Report:
                 f"{snap.state.value}, {snap.odometry_mm:.0f} mm, "
                 f"cycle p99 {loop_stats['cycle_p99_ms']:.1f} ms"
             )
+            if self._latch.latched:
+                text = f"{self._latch.status_text()}; {text}"
             if link.lost:
                 text = f"{link.lost_text(snap.now_s)}; {text}"
             self._notifier.status(text)

@@ -10,8 +10,9 @@ systemd restarts the daemon.
 
 States: ``idle`` (torque on, holding the angles it has), ``walking`` (a gait), ``holding``
 (stopped after finishing a step: the segments that grip keep gripping), ``estop`` (torque off on
-every servo), ``immobile`` (fewer than three working segments), ``relearning`` (walking is paused
-while a gait over the working segments is learned).
+every servo; it latches until ``arm``, across restarts too), ``immobile`` (fewer than three
+working segments), ``relearning`` (walking is paused while a gait over the working segments is
+learned).
 
 The runtime keeps the loop, its clock, the state machine and the step advance; its collaborators
 own the rest, each its own state:
@@ -26,6 +27,8 @@ own the rest, each its own state:
   checks, run between cycles (a command that switches torque writes it to the bus at once);
 - :class:`~controller.daemon.faults.StepFaults`: the simulator's fault injector, if there is
   one, and the faults held for a gait step;
+- :class:`~controller.daemon.latch.EstopLatch`: the estop latch, in memory and in the runtime
+  directory's latch file, until ``arm``;
 - :class:`~controller.daemon.report.Report`: status, telemetry and the periodic summary, built
   from a :class:`~controller.daemon.state.Snapshot` of the runtime.
 
@@ -52,6 +55,7 @@ from controller.bus.bus import Bus
 from controller.daemon.commands import COMMANDS, CommandHandlers
 from controller.daemon.config import Config, control_period_s, cycle_wire_time_s, health_read_fields
 from controller.daemon.faults import StepFaults
+from controller.daemon.latch import EstopLatch
 from controller.daemon.learn import LearnJob, gait_name
 from controller.daemon.link import BusLink
 from controller.daemon.paths import default_state_dir
@@ -118,7 +122,10 @@ class Runtime:
         publish: Callable[[dict[str, Any]], None] | None = None,
         injector: FaultInjector | None = None,
         gaits: Mapping[str, Gait] | None = None,
+        latch: EstopLatch | None = None,
     ) -> None:
+        """``latch``: the estop latch (``wormd`` gives it its file in the runtime directory;
+        None: one in memory only)."""
         self.config = config
         self.bus = bus
         self.notifier = notifier
@@ -172,6 +179,10 @@ class Runtime:
         )
         self.link = BusLink(bus, config.bus, config.health.dead_missed_cycles, self, notifier)
         self.faults = StepFaults(injector)
+        self.latch = latch if latch is not None else EstopLatch(None)
+        # held around every torque-on write, which re-checks the latch inside it: an estop (which
+        # never waits for it) latches first, so no torque-on goes out after its torque-off
+        self._torque_lock = asyncio.Lock()
         self.report = Report(
             segments=self.segments,
             health=self.health,
@@ -180,6 +191,7 @@ class Runtime:
             link=self.link,
             relearn=self.relearn,
             faults=self.faults,
+            latch=self.latch,
             wire_time_s=cycle_wire_time_s(config),
             telemetry_hz=config.socket.telemetry_hz,
             summary_interval_s=config.loop.summary_interval_s,
@@ -191,6 +203,7 @@ class Runtime:
             link=self.link,
             relearn=self.relearn,
             faults=self.faults,
+            latch=self.latch,
             gait=config.gait,
             relearn_settings=config.relearn,
             servo_map=servo_map,
@@ -228,9 +241,24 @@ class Runtime:
     # ------------------------------------------------------------------------- lifecycle
 
     async def start(self) -> None:
-        """Torque on, read every servo whole, and hold the angles the robot has."""
-        await self._take_over(proto.TorqueMode.ON)
+        """Torque on, read every servo whole, and hold the angles the robot has; with the
+        estop latched (the latch file found), torque off instead, and state ``estop``."""
+        latched = self.latch.latched
+        if latched:
+            self._estopped()
+        await self._take_over(proto.TorqueMode.OFF if latched else proto.TorqueMode.ON)
         self._started_s = self.now_s()
+        if self.latch.latched:
+            log.warning(
+                "estop_latched_at_start",
+                since=self.latch.as_dict()["since"],
+                reason=self.latch.reason,
+                file=str(self.latch.path),
+                done="servos taken over with torque off",
+                hint="wormctl arm to re-arm",
+            )
+            if self.notifier is not None:
+                self.notifier.status(self.latch.status_text())
 
     async def _take_over(self, torque: proto.TorqueMode) -> None:
         """What start does, and a reconnection again: ``torque`` on the working segments' servos
@@ -238,11 +266,17 @@ class Runtime:
         ids = self.servo_map.all_ids
         driven = [sid for k in self.working for sid in self.servo_map.ids[k]]
         passive = [sid for sid in ids if sid not in driven]
-        if driven:
-            await self.bus.write_register(driven, "torque_enable", int(torque))
-        if passive:
-            await self.bus.write_register(passive, "torque_enable", int(self._failed_mode()))
-        self.torque_on = torque is proto.TorqueMode.ON
+        async with self._torque_lock:
+            if self.latch.latched:
+                torque = proto.TorqueMode.OFF
+            if driven:
+                await self.bus.write_register(driven, "torque_enable", int(torque))
+            if passive:
+                await self.bus.write_register(passive, "torque_enable", int(self._failed_mode()))
+            if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
+                await self._torque_off()
+                torque = proto.TorqueMode.OFF
+            self.torque_on = torque is proto.TorqueMode.ON
         missing = await self.schedule.read_whole()
         if len(missing) == len(ids):
             log.error("no_servo_answers", servos=len(ids))
@@ -273,7 +307,7 @@ class Runtime:
         on_shutdown = self.config.safety.on_shutdown
         if self.link.lost:
             log.warning("shutdown_while_bus_lost", hint="the servos keep their last goals")
-        elif on_shutdown == "relax" or self.state is State.ESTOP:
+        elif on_shutdown == "relax" or self.state is State.ESTOP or self.latch.latched:
             try:
                 await self._torque_off()
             except BusLostError as exc:
@@ -287,13 +321,21 @@ class Runtime:
         )
         self.torque_on = False
 
-    async def _torque_on(self) -> None:
-        self.goal_angles = self._angles_held()  # hold where the servos are: torque on, no jump
-        await self.bus.write_goals(self.servo_map.goals_deg(self.goal_angles, self.working))
-        await self.bus.write_register(
-            self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.ON)
-        )
-        self.torque_on = True
+    async def _torque_on(self, cmd: str) -> None:
+        """Torque on every servo, holding the angles they have, for the command ``cmd``;
+        refused (``estopped``) if the estop is latched, before or during the writes."""
+        async with self._torque_lock:
+            self.latch.check(cmd)
+            self.goal_angles = self._angles_held()  # hold where the servos are: no jump
+            await self.bus.write_goals(self.servo_map.goals_deg(self.goal_angles, self.working))
+            self.latch.check(cmd)  # an estop while the goals went out: no torque-on after it
+            await self.bus.write_register(
+                self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.ON)
+            )
+            if self.latch.latched:  # an estop while it went out: its torque-off may be first
+                await self._torque_off()
+                raise self.latch.refusal(cmd)
+            self.torque_on = True
 
     # ------------------------------------------------------------------------- the loop
 
@@ -609,7 +651,7 @@ class Runtime:
         """The port is open again: if servos answer on it, torque (on, unless an estop came
         meanwhile), read every servo whole, goals = the angles read; the torque sent, or None
         when no servo answers."""
-        estop = estop or not self.torque_on
+        estop = estop or not self.torque_on or self.latch.latched
         previous = self.goal_angles
         order = [*self.working, *(k for k in range(self.n_segments) if k not in self.working)]
         if not await self.schedule.a_servo_answers(order):
@@ -646,8 +688,9 @@ class Runtime:
         return self.steps_done + (1 if under_way else 0)
 
     async def walk(self, name: str, gait: Gait, steps: int | None) -> None:
+        self.latch.check("walk")
         if not self.torque_on:
-            await self._torque_on()
+            await self._torque_on("walk")
         if self.state is not State.WALKING or name != self.gait_name:
             self.gait = gait
             if name != self.gait_name:
@@ -663,8 +706,9 @@ class Runtime:
 
     async def walk_after_relearning(self, steps: int | None) -> None:
         """Segments failed while standing: learn a gait for the ones that work, then walk."""
+        self.latch.check("walk")
         if not self.torque_on:
-            await self._torque_on()
+            await self._torque_on("walk")
         self._resume_walking = True
         self.steps_left = steps
         await self._relearn()
@@ -681,19 +725,50 @@ class Runtime:
         self.executor.done = True
 
     async def estop(self) -> None:
-        await self._torque_off()
+        """Latch first (at once, before any await: a torque-on under way sees it), then
+        torque off on every servo, whatever else holds the bus."""
+        self.latch.set("estop command")
         self._estopped()
         self._relaxing = False
         self._stop_after_step = False
-        log.warning("estop", servos=len(self.servo_map.all_ids))
+        await self._torque_off()
+        log.warning(
+            "estop",
+            servos=len(self.servo_map.all_ids),
+            done="torque off on every servo; latched until wormctl arm",
+            latch_file=str(self.latch.path) if self.latch.persisted else None,
+        )
 
     def estop_while_lost(self) -> None:
+        self.latch.set("estop command while the bus was lost")
         self._estopped()
-        log.warning("estop_while_bus_lost", servos=len(self.servo_map.all_ids))
+        self._relaxing = False
+        self._stop_after_step = False
+        log.warning(
+            "estop_while_bus_lost",
+            servos=len(self.servo_map.all_ids),
+            done="latched; torque off once the bus is back",
+        )
+
+    def arm(self) -> bool:
+        """Clear the estop latch: ``estop`` becomes ``idle``, torque still off (walk or relax
+        turn it on). False if it was not latched."""
+        was = self.latch.clear()
+        if self.state is State.ESTOP:
+            self.state = State.IDLE
+            self.reason = None
+        log.warning(
+            "arm",
+            was_latched=was,
+            state=self.state.value,
+            done="estop latch cleared, torque stays off" if was else "nothing: not estopped",
+        )
+        return was
 
     async def relax(self) -> None:
+        self.latch.check("relax")
         if not self.torque_on:
-            await self._torque_on()
+            await self._torque_on("relax")
         angles = [seg.angle_deg for seg in self.segments]
         self.executor.start(
             [REST_DEG] * self.n_segments, self.now_s(), angles, [False] * self.n_segments
@@ -706,13 +781,20 @@ class Runtime:
 
     async def clear_failures(self, segment: int | None) -> list[int]:
         """Unlatch the failures of ``segment`` (None: all), their servos' torque as the rest's."""
+        self.latch.check("health")
         cleared = self.health.clear(segment)
         if cleared:
-            await self.bus.write_register(
-                [sid for k in cleared for sid in self.servo_map.ids[k]],
-                "torque_enable",
-                int(proto.TorqueMode.ON if self.torque_on else proto.TorqueMode.OFF),
-            )
+            async with self._torque_lock:
+                torque = proto.TorqueMode.ON if self.torque_on else proto.TorqueMode.OFF
+                if self.latch.latched:
+                    torque = proto.TorqueMode.OFF
+                await self.bus.write_register(
+                    [sid for k in cleared for sid in self.servo_map.ids[k]],
+                    "torque_enable",
+                    int(torque),
+                )
+                if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
+                    await self._torque_off()
             self._set_working()
             if self.state is State.IMMOBILE and len(self.working) >= MIN_WORKING_SEGMENTS:
                 self.state = State.HOLDING

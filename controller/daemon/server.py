@@ -72,6 +72,12 @@ CLOSE_TIMEOUT_S: Final = 1.0
 
 #: The command the server answers itself.
 WATCH: Final = "watch"
+#: Commands that only look: not logged as they come (every other one is, with its sender).
+OBSERVING: Final = frozenset({"status", "gaits", WATCH})
+#: The command a client over a connection limit still gets answered.
+ESTOP: Final = "estop"
+#: How long a client over a limit has to send its first line (an estop is carried out).
+BUSY_READ_S: Final = 1.0
 
 
 class AlreadyRunningError(WormdError):
@@ -120,6 +126,8 @@ class _Client:
         self.sender: asyncio.Task[None] | None = None
         self.interval_s = 0.0  # 0: every event
         self.next_due_s = 0.0
+        self.uid: int | None = None  # the connecting process's (SO_PEERCRED)
+        self.peer: dict[str, int] = {}
 
 
 def _peer(writer: asyncio.StreamWriter) -> dict[str, int]:
@@ -155,9 +163,18 @@ class ControlServer:
         watch_queue_lines: int = 256,
         *,
         write_timeout_s: float = WRITE_TIMEOUT_S,
+        max_clients_per_uid: int | None = None,
+        idle_timeout_s: float | None = None,
     ) -> None:
+        """``max_clients_per_uid``: connections one user may hold (None: ``max_clients``);
+        ``idle_timeout_s``: a client that is not watching and sends no complete line for this
+        long is disconnected (None: never)."""
         if max_clients < 1:
             raise ValueError(f"max_clients must be >= 1, got {max_clients}")
+        if max_clients_per_uid is not None and max_clients_per_uid < 1:
+            raise ValueError(f"max_clients_per_uid must be >= 1, got {max_clients_per_uid}")
+        if idle_timeout_s is not None and not idle_timeout_s > 0:
+            raise ValueError(f"idle_timeout_s must be > 0, got {idle_timeout_s}")
         if watch_queue_lines < 1:
             raise ValueError(f"watch_queue_lines must be >= 1, got {watch_queue_lines}")
         if not write_timeout_s > 0:
@@ -165,6 +182,8 @@ class ControlServer:
         self.path = Path(path)
         self.mode = mode
         self.max_clients = max_clients
+        self.max_clients_per_uid = max_clients_per_uid or max_clients
+        self.idle_timeout_s = idle_timeout_s
         self.watch_queue_lines = watch_queue_lines
         self.write_timeout_s = write_timeout_s
         self._handler = handler
@@ -181,6 +200,7 @@ class ControlServer:
         self._oversized_lines = 0
         self._dropped_watchers = 0
         self._write_timeouts = 0
+        self._idle_timeouts = 0
         self._published = 0
         self._unencodable_events = 0
 
@@ -360,21 +380,26 @@ class ControlServer:
         if self._closing:
             writer.transport.abort()
             return
-        if len(self._clients) >= self.max_clients:
-            self._errors[ErrorCode.BUSY] += 1
-            log.warning("refused a client: too many", max_clients=self.max_clients)
-            message = (
-                f"wormd is busy: {len(self._clients)} clients are connected, the limit is "
-                f"{self.max_clients}; try again later"
-            )
-            writer.write(encode_line(error_reply(None, ErrorCode.BUSY, message)))
-            await self._close_writer(writer)
+        peer = _peer(writer)
+        uid = peer.get("peer_uid")
+        same_user = sum(1 for c in self._clients if uid is not None and c.uid == uid)
+        if len(self._clients) >= self.max_clients or same_user >= self.max_clients_per_uid:
+            if len(self._clients) >= self.max_clients:
+                why = f"{len(self._clients)} clients are connected, the limit is {self.max_clients}"
+            else:
+                why = (
+                    f"user {uid} has {same_user} connections, the limit per user is "
+                    f"{self.max_clients_per_uid}"
+                )
+            await self._refuse_busy(reader, writer, why, peer)
             return
         self._connections += 1
         client = _Client(self._connections, reader, writer)
+        client.uid = uid
         client.task = asyncio.current_task()
         self._clients[client] = None
-        log.debug("client connected", client=client.number, **_peer(writer))
+        log.debug("client connected", client=client.number, **peer)
+        client.peer = peer
         try:
             await self._serve(client)
         except (_ClientGoneError, ConnectionError):
@@ -389,6 +414,39 @@ class ControlServer:
             await self._close_writer(writer)
             log.debug("client disconnected", client=client.number)
 
+    async def _refuse_busy(
+        self,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        why: str,
+        peer: dict[str, int],
+    ) -> None:
+        """A client over a limit: its first line is still read (briefly), and an estop in it is
+        carried out and answered, so that estop always gets through; anything else is
+        answered ``busy``. Then the connection is closed."""
+        self._errors[ErrorCode.BUSY] += 1
+        log.warning("refused a client: too many", why=why, **peer)
+        reply = error_reply(None, ErrorCode.BUSY, f"wormd is busy: {why}; try again later")
+        try:
+            writer.write(self._hello_line())
+            line = await asyncio.wait_for(reader.readuntil(b"\n"), BUSY_READ_S)
+        except (TimeoutError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, OSError):
+            line = b""
+        if line.strip():
+            try:
+                request = json.loads(line)
+            except (ValueError, UnicodeDecodeError):
+                request = None
+            if isinstance(request, dict) and request.get("cmd") == ESTOP:
+                self._requests += 1
+                log.warning("estop from a client over the limit", **peer)
+                reply, _ = await self._answer(line, peer)
+            elif isinstance(request, dict):
+                reply["id"] = request.get("id")
+        with contextlib.suppress(OSError, ValueError):
+            writer.write(self._encode_reply(reply))
+        await self._close_writer(writer)
+
     async def _close_writer(self, writer: asyncio.StreamWriter) -> None:
         if not writer.is_closing():
             writer.close()
@@ -401,7 +459,17 @@ class ControlServer:
         await self._send(client, self._hello_line())
         while True:
             try:
-                line = await client.reader.readuntil(b"\n")
+                timeout = None if client.queue is not None else self.idle_timeout_s
+                line = await asyncio.wait_for(client.reader.readuntil(b"\n"), timeout)
+            except TimeoutError:
+                self._idle_timeouts += 1
+                log.info(
+                    "client idle; closing the connection",
+                    client=client.number,
+                    idle_timeout_s=self.idle_timeout_s,
+                    **client.peer,
+                )
+                return
             except asyncio.IncompleteReadError as exc:
                 if exc.partial.strip():
                     log.debug("client left in the middle of a line", client=client.number)
@@ -420,7 +488,7 @@ class ControlServer:
             if not line.strip():
                 continue
             self._requests += 1
-            reply, watch_interval_s = await self._answer(line)
+            reply, watch_interval_s = await self._answer(line, client.peer)
             data = self._encode_reply(reply)
             if client.writer.is_closing():
                 raise _ClientGoneError
@@ -465,8 +533,11 @@ class ControlServer:
 
     # ---- requests ------------------------------------------------------------------------
 
-    async def _answer(self, line: bytes) -> tuple[dict[str, Any], float | None]:
-        """The reply to one line, and the watch interval if it started watching."""
+    async def _answer(
+        self, line: bytes, peer: Mapping[str, int] | None = None
+    ) -> tuple[dict[str, Any], float | None]:
+        """The reply to one line, and the watch interval if it started watching. A command
+        that can change the robot is logged at info with ``peer`` (the client's uid and pid)."""
         try:
             text = line.decode("utf-8")
         except UnicodeDecodeError as exc:
@@ -505,6 +576,8 @@ class ControlServer:
             return self._error(request_id, ErrorCode.UNKNOWN_COMMAND, message), None
         if cmd == WATCH:
             return self._answer_watch(request_id, args)
+        if cmd not in OBSERVING:
+            log.info("command", cmd=cmd, args=args, **(peer or {}))
         try:
             result = await self._handler(cmd, args)
         except CommandError as exc:
@@ -649,6 +722,7 @@ class ControlServer:
             "errors": dict(sorted(self._errors.items())),
             "oversized_lines": self._oversized_lines,
             "write_timeouts": self._write_timeouts,
+            "idle_timeouts": self._idle_timeouts,
             "published_events": self._published,
             "unencodable_events": self._unencodable_events,
         }

@@ -20,6 +20,7 @@ accept exactly these argument names; an argument in brackets is sent only when g
     wormctl walk [GAIT] [--steps N]       {"cmd": "walk", "args": {["gait": str], ["steps": int>0]}}
     wormctl stop                          {"cmd": "stop", "args": {}}
     wormctl estop                         {"cmd": "estop", "args": {}}
+    wormctl arm                           {"cmd": "arm", "args": {}}
     wormctl relax                         {"cmd": "relax", "args": {}}
     wormctl gaits                         {"cmd": "gaits", "args": {}}
     wormctl learn [--budget-s S]          {"cmd": "learn", "args": {["budget_s": number>0]}}
@@ -43,6 +44,11 @@ until the daemon begins gait step N (as ``status`` counts steps; 0 is the first)
 without a target clears every fault. Fault injection exists only on the simulator: the in-process
 one, or a ``wormsim --pty --control PATH`` named by ``sim.control_socket`` (``not_sim``
 otherwise; ``sim_unreachable`` when that socket does not answer).
+
+``estop`` latches, in memory and across restarts of the daemon (a latch file in its runtime
+directory): until ``arm``, ``walk``, ``relax``, ``learn`` and ``health clear`` are refused with
+``estopped``. ``arm`` clears the latch (the state goes from ``estop`` to ``idle``, torque stays off
+until ``walk`` or ``relax``); arming a daemon that is not estopped does nothing and says so.
 
 ``watch`` is answered by the server itself (see :mod:`controller.daemon.server`): after its
 reply every telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at
@@ -322,6 +328,7 @@ _STATUS_KEYS: Final = frozenset(
     {
         "state",
         "reason",
+        "estop",
         "segments",
         "working_segments",
         "gait",
@@ -413,6 +420,12 @@ def format_status(status: Any) -> str:
     lost_line = _bus_lost_line(_get(status, "bus"))
     if lost_line:
         lines.append(lost_line)
+    estop = _get(status, "estop")
+    if isinstance(estop, dict) and estop.get("latched"):
+        lines.append(
+            f"ESTOPPED (latched since {_cell(estop.get('since'))}: {_cell(estop.get('reason'))}):"
+            " wormctl arm to re-arm"
+        )
     for failure in _dicts(_get(status, "failures")):
         servos = failure.get("servos")
         servo_text = ",".join(_cell(v) for v in servos) if isinstance(servos, list) else "-"
@@ -614,7 +627,12 @@ def build_parser() -> OneLineParser:
     walk.add_argument("gait", nargs="?", metavar="GAIT", help="gait name (default: the daemon's)")
     walk.add_argument("--steps", type=positive_int, metavar="N", help="stop after N steps")
     add("stop", parents=[common], help="finish the step, then hold, gripping")
-    add("estop", parents=[common], help="emergency stop: torque off on every servo at once")
+    add(
+        "estop",
+        parents=[common],
+        help="emergency stop: torque off on every servo at once; latches until arm",
+    )
+    add("arm", parents=[common], help="clear a latched estop (torque stays off until walk)")
     add("relax", parents=[common], help="move every segment to its resting angle (0 deg)")
     add("gaits", parents=[common], help="the known gaits")
     learn = add("learn", parents=[common], help="relearn a gait for the working segments")

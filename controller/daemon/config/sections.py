@@ -342,6 +342,19 @@ class SocketConfig(Section):
         ),
     )
     max_clients: int = field(default=64, metadata=spec("connections served at once", low=1))
+    max_clients_per_uid: int = field(
+        default=16,
+        metadata=spec("connections one user may hold (an estop always gets through)", low=1),
+    )
+    idle_timeout_s: float = field(
+        default=60.0,
+        metadata=spec(
+            "a client that is not watching and sends no complete line for this long is "
+            "disconnected",
+            low=0.0,
+            low_open=True,
+        ),
+    )
     watch_queue_lines: int = field(
         default=256,
         metadata=spec("a watcher that falls this many lines behind is dropped", low=1),

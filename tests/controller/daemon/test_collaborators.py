@@ -16,6 +16,7 @@ from controller.bus.bus import Bus, LineCounters
 from controller.daemon.commands import CommandHandlers, check_args
 from controller.daemon.config import Config, config_from_mapping
 from controller.daemon.faults import StepFaults
+from controller.daemon.latch import EstopLatch
 from controller.daemon.learn import gait_name
 from controller.daemon.link import BusLink
 from controller.daemon.relearn import RelearnSupervisor
@@ -265,6 +266,7 @@ def report_on(tmp_path: Path, bus: FakeBus, link: BusLink, **kwargs: Any) -> Rep
         link=link,
         relearn=made["relearn"],
         faults=StepFaults(None),
+        latch=EstopLatch(None),
         wire_time_s=0.0125,
         telemetry_hz=kwargs.pop("telemetry_hz", 10.0),
         summary_interval_s=kwargs.pop("summary_interval_s", 60.0),
@@ -363,6 +365,10 @@ class FakeRobot:
     def estop_while_lost(self) -> None:
         self.asked.append(("estop_while_lost",))
 
+    def arm(self) -> bool:
+        self.asked.append(("arm",))
+        return False
+
     async def relax(self) -> None:
         self.asked.append(("relax",))
 
@@ -381,6 +387,7 @@ def handlers_on(
         link=link or link_on(FakeBus(lost=False, lost_error=None), FakeHost()),
         relearn=made["relearn"],
         faults=StepFaults(None),
+        latch=EstopLatch(None),
         gait=config.gait,
         relearn_settings=config.relearn,
         servo_map=made["servo_map"],

@@ -166,7 +166,11 @@ async def test_estop_turns_every_servo_off(short_dir):
         assert all(s.torque_mode is TorqueMode.OFF for s in robot.servo_states())
         status = await call(path, "status")
         assert status["state"] == "estop" and status["torque"] == "off"
-        # walking again turns the torque back on
+        # the estop latches: walking again needs arm first, which leaves the torque off
+        reply = await request(path, "walk")
+        assert reply["error"]["code"] == "estopped"
+        await call(path, "arm")
+        assert all(s.torque_mode is TorqueMode.OFF for s in robot.servo_states())
         await call(path, "walk")
         await asyncio.sleep(0.3)
         assert all(s.torque_mode is TorqueMode.ON for s in robot.servo_states())
@@ -233,10 +237,27 @@ async def test_bad_input_gets_errors_and_the_daemon_keeps_walking(short_dir):
 
 
 async def test_fifty_clients_at_once(short_dir):
-    async with running(make_config(short_dir, "e2e-fifty"), robot_on()) as (path, _task):
+    # one user here, so the per-user cap (16 by default) is raised to the whole limit
+    config = make_config(short_dir, "e2e-fifty", socket={"max_clients_per_uid": 64})
+    async with running(config, robot_on()) as (path, _task):
         await call(path, "walk")
         replies = await asyncio.gather(*(request(path, "status") for _ in range(50)))
         assert all(r["ok"] and r["result"]["state"] == "walking" for r in replies)
+
+
+async def test_one_user_over_the_per_user_cap_is_told_busy_but_estop_gets_through(short_dir):
+    robot = robot_on()
+    config = make_config(short_dir, "e2e-cap", socket={"max_clients_per_uid": 2})
+    async with running(config, robot) as (path, _task):
+        await call(path, "walk")
+        async with await Connection.open(path), await Connection.open(path):
+            refused = await request(path, "status")
+            assert refused["error"]["code"] == "busy" and "limit per user is 2" in (
+                refused["error"]["message"]
+            )
+            stopped = await request(path, "estop")
+            assert stopped["ok"] and stopped["result"]["state"] == "estop"
+        assert all(s.torque_mode is TorqueMode.OFF for s in robot.servo_states())
 
 
 async def test_watch_streams_telemetry(short_dir):

@@ -22,8 +22,10 @@ from typing import Any
 
 import pytest
 import structlog
+import structlog.testing
 
 from controller.daemon import paths
+from controller.daemon import server as server_module
 from controller.daemon.server import (
     AlreadyRunningError,
     ControlServer,
@@ -356,10 +358,11 @@ def test_more_than_max_clients_are_told_busy(sock_path: Path) -> None:
         async with serving(sock_path, max_clients=2) as server:
             first = await Client.connect(sock_path)
             second = await Client.connect(sock_path)
-            third = await Client.connect(sock_path, read_hello=False)
-            reply = await third.recv()
-            assert reply["ok"] is False
+            third = await Client.connect(sock_path)  # the hello, then its first line is read
+            reply = await third.call({"id": 7, "cmd": "status"})
+            assert reply["ok"] is False and reply["id"] == 7
             assert reply["error"]["code"] == ErrorCode.BUSY
+            assert "2 clients are connected, the limit is 2" in reply["error"]["message"]
             assert await third.at_eof()
             assert (await first.call({"id": 1, "cmd": "status"}))["ok"] is True
             await second.close()
@@ -772,3 +775,107 @@ def test_default_state_dir_order(monkeypatch: pytest.MonkeyPatch) -> None:
     assert paths.default_state_dir(env) == Path("/home/u/.state/wormd")
     monkeypatch.setenv("HOME", "/home/someone")
     assert paths.default_state_dir({}) == Path("/home/someone/.local/state/wormd")
+
+
+# ---- limits on clients ------------------------------------------------------------------------
+
+
+def test_an_estop_gets_through_when_every_slot_is_taken(sock_path: Path) -> None:
+    calls: list[str] = []
+
+    async def handler(cmd: str, args: dict[str, Any]) -> Any:
+        calls.append(cmd)
+        return {"state": "estop", "torque": "off"}
+
+    async def scenario() -> None:
+        server = ControlServer(sock_path, handler, ("status", "estop"), {}, max_clients=2)
+        await server.start()
+        try:
+            holders = [await Client.connect(sock_path) for _ in range(2)]
+            late = await Client.connect(sock_path)
+            reply = await late.call({"id": "stop!", "cmd": "estop"})
+            assert reply == {
+                "id": "stop!",
+                "ok": True,
+                "result": {"state": "estop", "torque": "off"},
+            }
+            assert calls == ["estop"]
+            assert await late.at_eof()
+            other = await Client.connect(sock_path)
+            assert (await other.call({"id": 2, "cmd": "status"}))["error"]["code"] == "busy"
+            assert calls == ["estop"]  # only an estop is carried out for a client over the limit
+            for client in [*holders, other]:
+                await client.close()
+        finally:
+            await server.close()
+
+    run(scenario())
+
+
+def test_a_silent_client_over_the_limit_is_told_busy_after_a_moment(
+    sock_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(server_module, "BUSY_READ_S", 0.1)
+
+    async def scenario() -> None:
+        async with serving(sock_path, max_clients=1):
+            holder = await Client.connect(sock_path)
+            late = await Client.connect(sock_path)
+            reply = await asyncio.wait_for(late.recv(), 2.0)
+            assert reply["error"]["code"] == ErrorCode.BUSY
+            await holder.close()
+
+    run(scenario())
+
+
+def test_one_user_cannot_take_every_slot(sock_path: Path) -> None:
+    async def scenario() -> None:
+        async with serving(sock_path, max_clients=8, max_clients_per_uid=2) as server:
+            mine = [await Client.connect(sock_path) for _ in range(2)]
+            third = await Client.connect(sock_path)
+            reply = await third.call({"id": 1, "cmd": "status"})
+            assert reply["error"]["code"] == ErrorCode.BUSY
+            assert (
+                f"user {os.getuid()} has 2 connections, the limit per user is 2"
+                in (reply["error"]["message"])
+            )
+            assert server.stats()["clients"] == 2
+            for client in mine:
+                await client.close()
+
+    run(scenario())
+
+
+def test_an_idle_client_is_disconnected_but_a_watcher_is_not(sock_path: Path) -> None:
+    async def scenario() -> None:
+        async with serving(sock_path, idle_timeout_s=0.2) as server:
+            idle = await Client.connect(sock_path)
+            watcher = await Client.connect(sock_path)
+            assert (await watcher.call({"id": 1, "cmd": "watch"}))["ok"] is True
+            partial = await Client.connect(sock_path)
+            await partial.send(b'{"id": 2, "cmd": "sta')  # never finished
+            assert await asyncio.wait_for(idle.at_eof(), 2.0)
+            assert await asyncio.wait_for(partial.at_eof(), 2.0)
+            await asyncio.sleep(0.3)
+            assert server.stats()["clients"] == 1  # the watcher stays
+            assert server.stats()["idle_timeouts"] == 2
+            await watcher.close()
+
+    run(scenario())
+
+
+def test_a_command_that_changes_the_robot_is_logged_with_its_sender(sock_path: Path) -> None:
+    async def scenario() -> list[Any]:
+        with structlog.testing.capture_logs() as logs:
+            async with serving(sock_path):
+                client = await Client.connect(sock_path)
+                await client.call({"id": 1, "cmd": "status"})
+                await client.call({"id": 2, "cmd": "echo", "args": {"x": 1}})
+                await client.close()
+        return logs
+
+    logs = run(scenario())
+    commands = [entry for entry in logs if entry["event"] == "command"]
+    assert [entry["cmd"] for entry in commands] == ["echo"]  # status only looks
+    assert commands[0]["args"] == {"x": 1}
+    assert commands[0]["peer_uid"] == os.getuid() and commands[0]["peer_pid"] == os.getpid()

@@ -26,7 +26,7 @@ from controller.daemon.server import ControlServer
 from controller.tools import wormctl
 from wormcore.wire import CommandError, ErrorCode
 
-COMMANDS = ("status", "walk", "stop", "estop", "relax", "gaits", "learn", "fault")
+COMMANDS = ("status", "walk", "stop", "estop", "arm", "relax", "gaits", "learn", "fault")
 
 FULL_STATUS: dict[str, Any] = {
     "state": "walking",
@@ -151,6 +151,7 @@ def one_error_line(err: str) -> str:
         (["walk", "retrograde", "--steps", "3"], "walk", {"gait": "retrograde", "steps": 3}),
         (["stop"], "stop", {}),
         (["estop"], "estop", {}),
+        (["arm"], "arm", {}),
         (["relax"], "relax", {}),
         (["gaits"], "gaits", {}),
         (["learn"], "learn", {}),
