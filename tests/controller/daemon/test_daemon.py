@@ -252,8 +252,9 @@ async def test_one_user_over_the_per_user_cap_is_told_busy_but_estop_gets_throug
         await call(path, "walk")
         async with await Connection.open(path), await Connection.open(path):
             refused = await request(path, "status")
-            assert refused["error"]["code"] == "busy" and "limit per user is 2" in (
-                refused["error"]["message"]
+            assert (
+                refused["error"]["code"] == "busy"
+                and "limit per user is 2" in (refused["error"]["message"])
             )
             stopped = await request(path, "estop")
             assert stopped["ok"] and stopped["result"]["state"] == "estop"
