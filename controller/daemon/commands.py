@@ -13,6 +13,7 @@ Every error is a :class:`~wormcore.wire.CommandError` with a :class:`~wormcore.w
 
 from __future__ import annotations
 
+import math
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any, Protocol
 
@@ -96,8 +97,18 @@ class Robot(Protocol):
     async def clear_failures(self, segment: int | None) -> list[int]: ...
 
 
+#: The longest a ``learn`` run may be given (its worker stops at the budget).
+MAX_BUDGET_S = 3600.0
+#: The most trials and steps per trial a ``learn`` run may ask for.
+MAX_TRIALS = 200_000
+MAX_LEARN_STEPS = 1000
+#: The most gait steps one ``walk`` may ask for (``stop`` ends any walk before).
+MAX_WALK_STEPS = 1_000_000
+
+
 def check_args(args: Mapping[str, Any], allowed: Mapping[str, tuple[type, ...]]) -> None:
-    """Every argument known and of its type (None passes; a bool is no int unless allowed)."""
+    """Every argument known and of its type (None passes; a bool is no int unless allowed),
+    and every number finite (JSON's Infinity and NaN parse as floats)."""
     for key, value in args.items():
         if key not in allowed:
             known = ", ".join(allowed) or "none"
@@ -110,6 +121,22 @@ def check_args(args: Mapping[str, Any], allowed: Mapping[str, tuple[type, ...]])
             raise CommandError(
                 ErrorCode.BAD_ARGS, f"argument {key!r} must be {names}, got {value!r}"
             )
+        if isinstance(value, float) and not math.isfinite(value):
+            raise CommandError(
+                ErrorCode.BAD_ARGS, f"argument {key!r} must be a finite number, got {value!r}"
+            )
+
+
+def check_at_most(name: str, value: float, limit: float) -> None:
+    """A bound a user can exceed by asking: a bad_args refusal that names the limit."""
+    if value > limit:
+
+        def shown(x: float) -> str:
+            return str(x) if isinstance(x, int) else f"{x:g}"
+
+        raise CommandError(
+            ErrorCode.BAD_ARGS, f"{name} may be at most {shown(limit)}, got {shown(value)}"
+        )
 
 
 class CommandHandlers:
@@ -206,6 +233,8 @@ class CommandHandlers:
         steps = args.get("steps")
         if steps is not None and steps < 1:
             raise CommandError(ErrorCode.BAD_ARGS, f"steps must be at least 1, got {steps}")
+        if steps is not None:
+            check_at_most("steps", steps, MAX_WALK_STEPS)
         working = robot.working
         if (
             args.get("gait") is None
@@ -300,6 +329,9 @@ class CommandHandlers:
             raise CommandError(
                 ErrorCode.BAD_ARGS, "budget_s must be positive, trials and steps at least 1"
             )
+        check_at_most("budget_s", budget, MAX_BUDGET_S)
+        check_at_most("trials", trials, MAX_TRIALS)
+        check_at_most("steps", steps, MAX_LEARN_STEPS)
         job = LearnJob(working, trials, steps, budget)
         self._relearn.learn(job)
         log.info("learn", working=list(working), trials=trials, budget_s=budget)

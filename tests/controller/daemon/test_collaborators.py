@@ -6,6 +6,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import dataclasses
+import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -13,7 +15,14 @@ from typing import Any, cast
 import pytest
 
 from controller.bus.bus import Bus, LineCounters
-from controller.daemon.commands import CommandHandlers, check_args
+from controller.daemon.commands import (
+    MAX_BUDGET_S,
+    MAX_LEARN_STEPS,
+    MAX_TRIALS,
+    MAX_WALK_STEPS,
+    CommandHandlers,
+    check_args,
+)
 from controller.daemon.config import Config, config_from_mapping
 from controller.daemon.faults import StepFaults
 from controller.daemon.latch import EstopLatch
@@ -417,6 +426,31 @@ def test_check_args_refuses_unknown_arguments_and_wrong_types() -> None:
     with pytest.raises(CommandError, match=r"\(arguments: none\)") as info:
         check_args({"x": 1}, {})
     assert info.value.code is ErrorCode.BAD_ARGS
+
+
+@pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan])
+def test_check_args_refuses_numbers_that_are_not_finite(value: float) -> None:
+    with pytest.raises(CommandError, match="argument 'budget_s' must be a finite number") as info:
+        check_args({"budget_s": value}, {"budget_s": (int, float)})
+    assert info.value.code is ErrorCode.BAD_ARGS
+
+
+async def test_learn_and_walk_arguments_are_bounded(tmp_path: Path) -> None:
+    robot = FakeRobot()
+    handlers, _released = handlers_on(tmp_path, robot)
+    cases = [
+        ("learn", {"budget_s": json.loads("Infinity")}, "must be a finite number, got inf"),
+        ("learn", {"budget_s": MAX_BUDGET_S + 1}, f"budget_s may be at most {MAX_BUDGET_S:g}"),
+        ("learn", {"trials": 10**8}, f"trials may be at most {MAX_TRIALS}, got 100000000"),
+        ("learn", {"steps": MAX_LEARN_STEPS + 1}, f"steps may be at most {MAX_LEARN_STEPS}"),
+        ("walk", {"steps": MAX_WALK_STEPS + 1}, f"steps may be at most {MAX_WALK_STEPS}"),
+    ]
+    for cmd, args, message in cases:
+        error = await refused(handlers, cmd, args)
+        assert error.code is ErrorCode.BAD_ARGS and message in error.message, (cmd, args)
+    assert robot.asked == []
+    reply = await handlers.handle("walk", {"steps": MAX_WALK_STEPS})
+    assert reply["steps"] == MAX_WALK_STEPS  # the bound itself is allowed
 
 
 async def test_the_handlers_check_arguments_and_state_before_asking_the_robot(
