@@ -89,6 +89,8 @@ socket:
   idle_timeout_s: 60.0          # a client not watching and silent this long is disconnected
   watch_queue_lines: 256        # a watcher that falls this many lines behind is dropped
   telemetry_hz: 10.0            # telemetry lines per second to watchers
+  operator_group: null          # may send every command (and root); null: whoever can connect
+  observer_group: null          # may send only status, watch, gaits, estop (needs the above)
 
 logging:
   level: info                   # debug, info, warning or error

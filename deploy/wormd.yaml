@@ -92,6 +92,16 @@ safety:
 socket:
   path: null                    # the daemon's default
   mode: "0660"                  # owner and group (wormctl users) only
+  # Roles. The socket's mode (and /run/wormd: 0750, group wormd) decides who may connect; these
+  # two groups decide what a connection may send. Both unset: whoever can connect, everything.
+  # With operator_group set, only its members (and root, and user wormd) may walk, stop, relax,
+  # learn, arm, health and fault; members of observer_group may send status, watch, gaits and
+  # estop; anyone else who can connect may send estop only. A group that does not exist stops
+  # wormd at start. For example, everyone in group wormd watches and only those also in
+  # wormd-operator drive (groupadd wormd-operator; usermod -aG wormd,wormd-operator NAME):
+  # operator_group: wormd-operator
+  # observer_group: wormd
+  # With mode "0666" and RuntimeDirectoryMode=0755 (a drop-in) any local user may estop.
 
 model:
   course:

@@ -8,13 +8,14 @@ from collections.abc import Callable
 import pytest
 
 from controller.daemon import main as wormd
-from controller.tools import wormctl
+from controller.tools import safestop, wormctl
 from learning import cli as wormlearn
 from sim import cli as wormsim
 
 TOOLS: dict[str, Callable[[list[str]], int]] = {
     "wormd": wormd.main,
     "wormctl": wormctl.main,
+    "wormd-safe-stop": safestop.main,
     "wormsim": wormsim.main,
     "wormlearn": wormlearn.main,
 }

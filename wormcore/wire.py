@@ -34,6 +34,7 @@ class ErrorCode(StrEnum):
     UNKNOWN_COMMAND = "unknown_command"
     BAD_ARGS = "bad_args"  # the command's arguments are wrong
     REFUSED = "refused"  # the command cannot be carried out in the robot's state
+    FORBIDDEN = "forbidden"  # the client's role (socket.operator_group) may not send it
     ESTOPPED = "estopped"  # the estop is latched: `arm` first (walk, relax, learn, health clear)
     NOT_SIM = "not_sim"  # a simulator-only command on a real robot
     SIM_UNREACHABLE = "sim_unreachable"  # the separate simulator does not answer

@@ -6,7 +6,13 @@ is a transition of the runtime's state machine, asked through :class:`Robot` (th
 the runtime the handlers see). While the bus is lost, the commands that need the servos are
 refused (``BUS_COMMANDS``); an estop is kept and carried out as soon as the bus is back. An
 estop latches (:class:`~controller.daemon.latch.EstopLatch`): until ``arm``, the commands that
-could turn torque on (``LATCHED_REFUSED``) are refused with ``estopped``.
+could turn torque on (``LATCHED_REFUSED``) are refused with ``estopped``, but for the actions of
+them that only make things safer (``LATCHED_ALLOWED``: ``learn cancel``).
+
+``learn`` takes an ``action``: ``start`` (the default: a learning run over the working segments)
+or ``cancel`` (the run under way, the ``learn`` command's or a relearning run after a failure:
+its worker is killed and gone before the answer; a relearning run leaves the robot holding,
+``holding`` with the reason "relearning cancelled by ..."). Nothing to cancel is ``refused``.
 
 Every error is a :class:`~wormcore.wire.CommandError` with a :class:`~wormcore.wire.ErrorCode`.
 """
@@ -60,6 +66,12 @@ BUS_COMMANDS = ("walk", "relax", "estop", "health")
 CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm"})
 #: Commands refused while the estop is latched (``estopped``, until ``arm``).
 LATCHED_REFUSED = frozenset({"walk", "relax", "learn", "health"})
+#: (command, action) of LATCHED_REFUSED that are allowed while latched: they only make it safer.
+LATCHED_ALLOWED = frozenset({("learn", "cancel")})
+#: The actions of ``learn`` (``start`` when none is given).
+LEARN_ACTIONS = ("start", "cancel")
+#: Who cancels, as a cancelled run's message and a relearning run's reason say.
+CANCELLED_BY = "the learn cancel command"
 
 Args = dict[str, Any]
 
@@ -184,7 +196,11 @@ class CommandHandlers:
         handler = self._handlers.get(cmd)
         if handler is None:
             raise CommandError(ErrorCode.UNKNOWN_COMMAND, f"unknown command {cmd!r}")
-        if cmd in LATCHED_REFUSED and self._latch.latched:
+        if (
+            cmd in LATCHED_REFUSED
+            and self._latch.latched
+            and (cmd, args.get("action")) not in LATCHED_ALLOWED
+        ):
             log.warning("refused_estopped", cmd=cmd)
             raise self._latch.refusal(cmd)
         if self._link.lost and cmd in BUS_COMMANDS:
@@ -311,10 +327,26 @@ class CommandHandlers:
         return {"cleared": cleared, "working_segments": list(self._robot.working)}
 
     async def learn(self, args: Args) -> dict[str, Any]:
-        """Learn a gait over the working segments in a worker (``controller.daemon.learn``)."""
-        check_args(args, {"budget_s": (int, float), "trials": (int,), "steps": (int,)})
+        """Learn a gait over the working segments in a worker (``controller.daemon.learn``);
+        ``{"action": "cancel"}``: cancel the run under way (:meth:`learn_cancel`)."""
+        check_args(
+            args,
+            {"action": (str,), "budget_s": (int, float), "trials": (int,), "steps": (int,)},
+        )
+        action = args.get("action")
+        action = "start" if action is None else action
+        if action not in LEARN_ACTIONS:
+            raise CommandError(
+                ErrorCode.BAD_ARGS,
+                f"action must be 'start' (the default) or 'cancel', got {args.get('action')!r}",
+            )
+        if action == "cancel":
+            return await self.learn_cancel(args)
         if self._relearn.learning:
-            raise CommandError(ErrorCode.REFUSED, "a gait is being learned already; see status")
+            raise CommandError(
+                ErrorCode.REFUSED,
+                "a gait is being learned already; see status (learn cancel stops it)",
+            )
         working = self._robot.working
         if len(working) < MIN_WORKING_SEGMENTS:
             raise CommandError(
@@ -336,6 +368,48 @@ class CommandHandlers:
         self._relearn.learn(job)
         log.info("learn", working=list(working), trials=trials, budget_s=budget)
         return job.as_dict()
+
+    async def learn_cancel(self, args: Args) -> dict[str, Any]:
+        """Cancel the learning run under way: the ``learn`` command's (the robot carries on as
+        it was) or a relearning run after a failure (the robot holds: ``holding``, the reason
+        says it was cancelled; ``walk`` learns again). The worker is gone before the answer and
+        nothing is kept. Allowed while the estop is latched; ``refused`` when no run is under
+        way (or it ended before it could be stopped)."""
+        given = sorted(key for key, value in args.items() if key != "action" and value is not None)
+        if given:
+            raise CommandError(
+                ErrorCode.BAD_ARGS, f"learn cancel takes no other arguments, got {', '.join(given)}"
+            )
+        last = self._relearn.learn_job
+        job = await self._relearn.cancel(CANCELLED_BY)
+        if job is None:
+            ended = "" if last is None else f" (the last one is {last.state}; see status)"
+            raise CommandError(
+                ErrorCode.REFUSED, f"no learning run to cancel: none is running{ended}"
+            )
+        if job.state != "cancelled":
+            raise CommandError(
+                ErrorCode.REFUSED,
+                f"no learning run to cancel: it ended ({job.state}) before it could be stopped; "
+                "see status",
+            )
+        robot = self._robot
+        elapsed = (job.ended_s or job.started_s) - job.started_s
+        detail = (
+            f"cancelled the {'relearning' if job.relearning else 'learning'} run over segments "
+            f"{' '.join(map(str, job.working))} after {elapsed:.1f} s ({job.trials_done} of "
+            f"{job.trials} trials); its worker is stopped, nothing was kept; state "
+            f"{robot.state.value}"
+        )
+        if job.relearning and robot.state is State.HOLDING:
+            detail += " (walk learns a gait again)"
+        return {
+            "cancelled": "relearning" if job.relearning else "learn",  # which run
+            "state": robot.state.value,
+            "reason": robot.reason,
+            "learning": job.as_dict(),
+            "detail": detail,
+        }
 
     async def fault(self, args: Args) -> dict[str, Any]:
         """Inject or clear a simulated fault (the simulator only; see ``sim.faults``).

@@ -5,6 +5,8 @@ the in-process simulator's, or a separate simulator's control socket) and the fa
 a gait step. The runtime tells it when a step begins (:meth:`StepFaults.began`, from the step
 advance) and forwards the faults due before that step's first goal packet
 (:meth:`StepFaults.forward`), which in lockstep is also before the simulator's clock moves on.
+``status`` lists the newest of them (a :class:`~controller.daemon.state.BoundedLog`); one that
+still waits for its step takes effect however many were made after it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 import structlog
 
 from controller.bus.backends import FaultInjector, InjectableFault
-from controller.daemon.state import LOGGER
+from controller.daemon.state import LOGGER, BoundedLog
 from wormcore.errors import WormdError
 
 log = structlog.get_logger(LOGGER)
@@ -53,13 +55,14 @@ class StepFaults:
 
     def __init__(self, injector: FaultInjector | None) -> None:
         self.injector = injector
-        self.faults: list[StepFault] = []  # pending and past, for status
+        self.faults: BoundedLog[StepFault] = BoundedLog()  # the newest, pending and past: status
+        self._waiting: list[StepFault] = []  # pending or forwarding, however old
         self._due: list[StepFault] = []  # to forward before the next goal packet
 
     @property
     def held(self) -> bool:
         """True once any step fault was made (the step advance then tells each step's start)."""
-        return bool(self.faults)
+        return self.faults.total > 0
 
     @property
     def due(self) -> bool:
@@ -67,14 +70,21 @@ class StepFaults:
         return bool(self._due)
 
     def hold(self, at_step: int, fault: InjectableFault) -> None:
-        self.faults.append(StepFault(at_step, fault))
+        pending = StepFault(at_step, fault)
+        self.faults.append(pending)
+        self._waiting.append(pending)
+
+    def _prune(self) -> None:
+        """Forget the faults that no longer wait (injected, failed, cleared); status keeps them."""
+        self._waiting = [f for f in self._waiting if f.state in ("pending", "forwarding")]
 
     def began(self, step: int, cycle: int) -> None:
         """Gait step ``step`` begins, in cycle ``cycle``: the faults waiting for it take effect
         now. They go to the injector before this cycle ends (:meth:`forward`); to a separate
         simulator they are "forwarding" until it acknowledges them."""
         assert self.injector is not None  # step faults are made by the fault command only
-        for pending in self.faults:
+        self._prune()
+        for pending in self._waiting:
             if pending.state != "pending" or pending.at_step > step:
                 continue
             pending.cycle = cycle
@@ -111,7 +121,7 @@ class StepFaults:
         home = next((k for k, members in enumerate(ids) if servo in members), None)
         members = ids[segment] if segment is not None and 0 <= segment < len(ids) else ()
         count = 0
-        for pending in self.faults:
+        for pending in self._waiting:
             if pending.state not in ("pending", "forwarding"):
                 continue
             fault = pending.fault
@@ -124,10 +134,12 @@ class StepFaults:
             if hit:
                 pending.state = "cleared"
                 count += 1
+        self._prune()
         return count
 
-    def as_list(self) -> list[dict[str, Any]]:
-        return [f.as_dict() for f in self.faults]
+    def as_status(self) -> dict[str, Any]:
+        """``step_faults`` (the newest, oldest first), ``step_faults_total``, ``..._dropped``."""
+        return self.faults.as_status("step_faults", StepFault.as_dict)
 
     def true_position_mm(self) -> float | None:
         """Where the simulated robot really is (None without a simulator, or if it cannot say)."""

@@ -3,7 +3,8 @@
 ``wormctl learn`` trains the low-memory Actor-Critic (``learning``, factored form) over the
 working segments in a worker process, so the control loop never waits for it: the onboard
 kinematic model (``model`` section) is the world it learns in, failed segments resting limp.
-A run has a time budget; a run over it is stopped and nothing is kept. A finished run is saved
+A run has a time budget; a run over it is stopped and nothing is kept, and so is a run cancelled
+(``wormctl learn cancel``, :meth:`LearnJob.cancel`). A finished run is saved
 atomically in the state directory (``learning.store``: a version, the geometry, the working mask,
 a checksum) as ``learned-<mask>.npz`` and becomes the gait ``learned-<mask>`` (mask: the working
 segments, e.g. ``012345``).
@@ -257,18 +258,31 @@ class LearnJob:
     steps: int
     budget_s: float
     warm: WarmStart | None = None
+    relearning: bool = False  # a relearning run after a failure (else the learn command's)
     started_s: float = field(default_factory=time.monotonic)
-    state: str = "running"  # running, done, failed, over_budget
+    state: str = "running"  # running, done, failed, over_budget, cancelled
     message: str | None = None
     result: dict[str, Any] | None = None
     gait: Gait | None = None
     ended_s: float | None = None
     trials_done: int = 0
+    # what the worker says (progress, its result) and a cancel, as run_learn_job reads them
+    _messages: asyncio.Queue[tuple[str, Any]] = field(
+        default_factory=asyncio.Queue, init=False, repr=False, compare=False
+    )
+
+    def cancel(self, reason: str) -> None:
+        """Stop the run: its worker is killed, nothing is kept, ``state`` becomes "cancelled"
+        and ``message`` ``reason`` (once :func:`run_learn_job` has seen it, at once if it waits).
+        A worker's answer that came first wins: the run ends as that says."""
+        if self.state == "running":
+            self._messages.put_nowait(("cancelled", reason))
 
     def as_dict(self) -> dict[str, Any]:
         elapsed = (self.ended_s or time.monotonic()) - self.started_s
         return {
             "state": self.state,
+            "relearning": self.relearning,
             "working_segments": list(self.working),
             "trials": self.trials,
             "trials_done": self.trials if self.state == "done" else self.trials_done,
@@ -327,7 +341,8 @@ async def run_learn_job(
 
     The process is spawned (the daemon has threads, which fork would copy half-alive); its
     answer comes back over a pipe that the event loop watches, so no thread waits for it. Over
-    budget, or when this coroutine is cancelled (the daemon stopping), the worker is killed.
+    budget, cancelled (:meth:`LearnJob.cancel`), or when this coroutine is cancelled (the daemon
+    stopping), the worker is killed and joined before this returns (or raises CancelledError).
     """
     out = state_dir / f"{gait_name(job.working)}.npz"
     loop = asyncio.get_running_loop()
@@ -349,7 +364,7 @@ async def run_learn_job(
         name="wormd-learn",
         daemon=True,
     )
-    messages: asyncio.Queue[tuple[str, Any]] = asyncio.Queue()
+    messages = job._messages
 
     def readable() -> None:
         try:
@@ -392,6 +407,18 @@ async def run_learn_job(
             await loop.run_in_executor(None, process.join, 5.0)
         receiver.close()
     job.ended_s = time.monotonic()
+    if status == "cancelled":
+        job.state = "cancelled"
+        job.message = str(payload)
+        log.warning(
+            "learn_cancelled",
+            relearning=job.relearning,
+            working=list(job.working),
+            trials_done=job.trials_done,
+            elapsed_s=round(job.ended_s - job.started_s, 2),
+            worker_exit=process.exitcode,
+        )
+        return job
     if status != "ok":
         job.state = "failed"
         job.message = f"learning failed: {payload}"

@@ -17,10 +17,19 @@ only one and its config is sound:
    directory (the socket's, ``estop``; see ``controller.daemon.latch``): torque off instead,
    state ``estop`` until ``wormctl arm``.
 
-SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
-``safety.on_shutdown`` (hold: torque stays on and the gripping segments keep gripping; relax:
-torque off; an estopped daemon: torque off whatever it says), the socket is removed, exit 0. A
-port that cannot be opened at start ends the daemon with exit 1. A port lost later (the adapter
+Every way out leaves the servos in a safe state:
+
+- SIGTERM (or SIGINT): STOPPING=1, the loop ends after its cycle, the safe stop of
+  ``safety.on_shutdown`` is sent (hold: the light hold, every segment stops where it stands and
+  the gripping ones keep a light press, torque on; relax: torque off; an estopped daemon: torque
+  off whatever it says), the socket is removed, exit 0.
+- An unexpected exception in the start or the loop (a bug): torque off on every servo, best
+  effort, the traceback logged once, exit 1 (systemd restarts the daemon).
+- SIGKILL, a watchdog abort (SIGABRT), a crash of the interpreter: nothing runs here; the unit's
+  ``ExecStopPost=wormd-safe-stop`` opens the port after the process is gone and turns torque
+  off (``controller.tools.safestop``).
+
+A port that cannot be opened at start ends the daemon with exit 1. A port lost later (the adapter
 unplugged) does not: the runtime holds, reopens it every ``bus.reconnect_interval_s`` and
 reports it (status, STATUS=), and only after ``bus.lost_exit_s`` (if > 0) does the daemon give
 up with exit 1, for systemd to restart it.
@@ -47,9 +56,9 @@ from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.server import ControlServer
+from controller.daemon.server import ControlServer, Roles
 from wormcore.cliutil import EXIT_USAGE, VERSION, OneLineParser
-from wormcore.errors import ConfigError, WormdError
+from wormcore.errors import BusLostError, ConfigError, WormdError
 from wormcore.wire import CommandError, ErrorCode
 
 log = structlog.get_logger("wormd")
@@ -104,6 +113,10 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
         watch_queue_lines=config.socket.watch_queue_lines,
         max_clients_per_uid=config.socket.max_clients_per_uid,
         idle_timeout_s=config.socket.idle_timeout_s,
+        roles=Roles(
+            operator_group=config.socket.operator_group,
+            observer_group=config.socket.observer_group,
+        ),
     )
     await server.start()
     transport = None
@@ -138,27 +151,22 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             injector=injector,
             latch=EstopLatch(latch_path(path.parent)),  # the runtime directory: /run/wormd
         )
-        await runtime.start()
-        for signum in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(signum, runtime.request_shutdown)
-        loop_task = asyncio.create_task(runtime.run(), name="control-loop")
-        ready = asyncio.create_task(runtime.ready.wait())
-        await asyncio.wait({loop_task, ready}, return_when=asyncio.FIRST_COMPLETED)
-        if runtime.ready.is_set():
-            notifier.ready(
-                runtime.latch.status_text()
-                if runtime.latch.latched
-                else f"walking ready: {config.robot.segments} segments on {port}"
+        try:
+            await _drive(runtime, config, notifier, loop, path)
+        except BusLostError:
+            raise  # lost for bus.lost_exit_s: nothing can be sent (the servos hold their goals)
+        except Exception as exc:  # a bug, or a fault no one foresaw: stop the robot, then exit
+            stopped = await runtime.emergency_stop(f"{type(exc).__name__}: {exc}")
+            if isinstance(exc, WormdError):
+                raise  # one line on stderr, from main()
+            log.exception("control_loop_failed", torque_off=stopped)
+            print(
+                f"wormd: internal error, stopping ({type(exc).__name__}: {exc}); "
+                f"torque {'off on every servo' if stopped else 'NOT confirmed off'}; "
+                "the traceback is in the log",
+                file=sys.stderr,
             )
-            log.info(
-                "ready",
-                port=port,
-                socket=str(path),
-                period_s=round(runtime.period_s, 4),
-                segments=config.robot.segments,
-            )
-        ready.cancel()
-        await loop_task  # until request_shutdown; a port lost for bus.lost_exit_s raises
+            return EXIT_FAILURE
         notifier.stopping()
         await runtime.shutdown()
         return 0
@@ -174,6 +182,38 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             await injector.close()
         if backend is not None:
             backend.release(port)  # the robot it made, if it made one
+
+
+async def _drive(
+    runtime: Runtime,
+    config: Config,
+    notifier: Notifier,
+    loop: asyncio.AbstractEventLoop,
+    path: Path,
+) -> None:
+    """Take the servos over, then run the loop until SIGTERM/SIGINT (READY=1 after its first
+    cycle); raises what the take-over or the loop raised."""
+    await runtime.start()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(signum, runtime.request_shutdown)
+    loop_task = asyncio.create_task(runtime.run(), name="control-loop")
+    ready = asyncio.create_task(runtime.ready.wait())
+    await asyncio.wait({loop_task, ready}, return_when=asyncio.FIRST_COMPLETED)
+    if runtime.ready.is_set():
+        notifier.ready(
+            runtime.latch.status_text()
+            if runtime.latch.latched
+            else f"walking ready: {config.robot.segments} segments on {config.bus.port}"
+        )
+        log.info(
+            "ready",
+            port=config.bus.port,
+            socket=str(path),
+            period_s=round(runtime.period_s, 4),
+            segments=config.robot.segments,
+        )
+    ready.cancel()
+    await loop_task  # until request_shutdown; a port lost for bus.lost_exit_s raises
 
 
 def main(argv: list[str] | None = None) -> int:

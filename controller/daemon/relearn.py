@@ -2,9 +2,15 @@
 
 It owns the relearning runs (a worker process each, ``controller.daemon.learn``), the online
 refinement of the gait walked after a resume (``controller.daemon.refine``), the saving of refined
-tables to the state directory, and the records of every resume and switch. The runtime decides
-*when* (a segment failed; a step ended) and keeps the state machine; the supervisor decides
-*what* is learned and with which budget, and tells the runtime the gait to walk.
+tables to the state directory, and the records of every resume and switch (the newest
+``STATUS_LOG_LIMIT`` of each, and their counts: :class:`~controller.daemon.state.BoundedLog`). The
+runtime decides *when* (a segment failed; a step ended) and keeps the state machine; the
+supervisor decides *what* is learned and with which budget, and tells the runtime the gait to walk.
+
+``learn cancel`` (:meth:`RelearnSupervisor.cancel`) stops the run under way, the ``learn``
+command's or a relearning run, and waits for its worker to be gone. A cancelled relearning run
+ends as a failed one does: the runtime's ``finished`` sees a run without a gait and holds
+(``holding``, its reason the run's message), so the robot is where a failed run leaves it.
 
 Lockstep (``loop.clock: lockstep``): a relearning run takes ``LOCKSTEP_LEARN_S`` of the shared
 clock, whatever its wall time (the robot holds for it, then the clock stands until the worker is
@@ -35,7 +41,7 @@ from controller.daemon.learn import (
     run_learn_job,
 )
 from controller.daemon.refine import Refiner
-from controller.daemon.state import LOGGER
+from controller.daemon.state import LOGGER, BoundedLog
 from learning.runs import TrainConfig, TrainResult
 from learning.store import load, save_result
 from wormcore.gaits import Gait, regressive_wave, two_motion_gait
@@ -99,10 +105,10 @@ class RelearnSupervisor:
         # lockstep: the cycle from which a relearning run's gait is walked, and what does it
         self._lockstep_due: int | None = None
         self._lockstep_resume: Callable[[], None] | None = None
-        self.resumes: list[dict[str, Any]] = []
+        self.resumes: BoundedLog[dict[str, Any]] = BoundedLog()
         self.refiner: Refiner | None = None
         self.refine_error: str | None = None
-        self.refinements: list[dict[str, Any]] = []
+        self.refinements: BoundedLog[dict[str, Any]] = BoundedLog()
         self._refine_task: asyncio.Task[None] | None = None
         self._save_task: asyncio.Task[None] | None = None
         self._step_mark: tuple[float, float] | None = None  # (time, odometry) at a step's start
@@ -145,7 +151,11 @@ class RelearnSupervisor:
 
         def then(job: LearnJob) -> None:
             due = self._lockstep_due
-            if self._lockstep and due is not None and self._cycle() < due:
+            if job.state == "cancelled":  # at once, in lockstep too: the clock runs on
+                self._lockstep_due = None
+                self._lockstep_resume = None
+                finished(job)
+            elif self._lockstep and due is not None and self._cycle() < due:
                 self._lockstep_resume = lambda: finished(job)  # at the cycle due
             else:
                 finished(job)
@@ -153,7 +163,8 @@ class RelearnSupervisor:
         # lockstep: the run takes LOCKSTEP_LEARN_S of the shared clock, whatever its wall time
         self._lockstep_due = self._cycle() + math.ceil(LOCKSTEP_LEARN_S / self._period_s)
         self._lockstep_resume = None
-        self._start(LearnJob(working, trials, steps, self.settings.budget_s, warm), True, then)
+        job = LearnJob(working, trials, steps, self.settings.budget_s, warm, relearning=True)
+        self._start(job, True, then)
         log.warning(
             "relearning",
             working=list(working),
@@ -186,10 +197,35 @@ class RelearnSupervisor:
         self._learn_task.add_done_callback(finished)
 
     def cancel_learning(self) -> None:
+        """The runtime's own cancel (immobile, another failure, shutdown): the task is cancelled
+        (its worker killed as it unwinds); nothing is told to the runtime."""
         if self._learn_task is not None and not self._learn_task.done():
             self._learn_task.cancel()
             if self.learn_job is not None:
                 self.learn_job.state = "cancelled"
+                self.learn_job.ended_s = time.monotonic()
+
+    async def cancel(self, by: str) -> LearnJob | None:
+        """Cancel the learning run under way for ``by`` (who asked, for the message): its worker
+        is killed and waited for, nothing is kept. A relearning run then ends as a failed one
+        does (the runtime holds; its reason is the run's message), at once in lockstep too.
+
+        Returns the run (its ``state`` "cancelled", or what it ended as when its worker's
+        answer came first), or None when no run was under way."""
+        job, task = self.learn_job, self._learn_task
+        if job is None or task is None or task.done() or not self.learning:
+            return None
+        if job.relearning:
+            segments = ", ".join(map(str, job.working))
+            reason = (
+                f"relearning cancelled by {by} (a gait over segments {segments}); walk learns "
+                "one again, walk GAIT walks a known gait"
+            )
+        else:
+            reason = f"cancelled by {by}; nothing was kept"
+        job.cancel(reason)
+        await asyncio.wait({task})  # its done callbacks (the runtime's finished) run first
+        return job
 
     async def lockstep_wait(self, relearning: bool) -> None:
         """Lockstep: a relearning run whose shared-clock time is up is waited for, the clock
@@ -257,7 +293,7 @@ class RelearnSupervisor:
             gait,
             tables,
             self.refine_settings,
-            seed=len(self.resumes),
+            seed=self.resumes.total,
             references=(two_motion_gait(len(working)), regressive_wave(len(working))),
         )
         refiner.config = stored.config

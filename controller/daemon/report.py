@@ -2,7 +2,10 @@
 and systemd's STATUS=), built from a :class:`~controller.daemon.state.Snapshot` of the runtime
 and what its collaborators say of themselves; and the loop's statistics (:class:`LoopStats`).
 
-The status fields are only ever added to (outside tests and the harness read them).
+The status fields are only ever added to (outside tests and the harness read them). Its logs
+(``failures``, ``resumes``, ``refinements``, ``step_faults``) are the newest
+:data:`~controller.daemon.state.STATUS_LOG_LIMIT` entries of each, beside ``<key>_total`` (every
+entry since the start) and ``<key>_dropped`` (the older ones left out).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from controller.daemon.latch import EstopLatch
 from controller.daemon.link import BusLink
 from controller.daemon.relearn import RelearnSupervisor
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.state import LOGGER, Snapshot
+from controller.daemon.state import LOGGER, BoundedLog, Snapshot
 from controller.robot.health import HealthMonitor
 from controller.robot.segments import Segment
 
@@ -29,6 +32,10 @@ log = structlog.get_logger(LOGGER)
 
 #: How many cycle times the statistics keep (p50/p99 over the last this many cycles).
 STATS_WINDOW = 2000
+#: Overruns are persistent (status and STATUS= say so) when at least this fraction of a window
+#: of at least OVERRUN_MIN_CYCLES cycles overran.
+OVERRUN_PERSISTENT = 0.5
+OVERRUN_MIN_CYCLES = 50
 
 
 def _percentiles(values: collections.deque[float], *qs: float) -> list[float]:
@@ -55,8 +62,38 @@ class LoopStats:
     jitters_s: collections.deque[float] = field(
         default_factory=lambda: collections.deque(maxlen=STATS_WINDOW)
     )
+    #: Whether each cycle of the window overran (ended after the next one's deadline).
+    overran: collections.deque[bool] = field(
+        default_factory=lambda: collections.deque(maxlen=STATS_WINDOW)
+    )
     cpu_s: float = 0.0
     overrun_streak: int = 0
+    refused_goals: int = 0  # cycles in which a segment's goal was not finite (held instead)
+
+    def overrun_fraction(self) -> float:
+        """The fraction of the window's cycles that overran (0 before any cycle)."""
+        return sum(self.overran) / len(self.overran) if self.overran else 0.0
+
+    def overrunning(self) -> bool:
+        """Persistent overruns: over a window of at least OVERRUN_MIN_CYCLES cycles, at least
+        OVERRUN_PERSISTENT of them ended late. The loop still runs (skipping periods), but
+        each of its goals goes out late: the period is too short for this line and host."""
+        return (
+            len(self.overran) >= OVERRUN_MIN_CYCLES
+            and self.overrun_fraction() >= OVERRUN_PERSISTENT
+        )
+
+    def overrun_text(self) -> str | None:
+        """One line saying the loop overruns and what period it needs, or None."""
+        if not self.overrunning():
+            return None
+        p99_s = _percentiles(self.durations_s, 0.99)[0]
+        needed_s = math.ceil(p99_s * 1.1 * 1000) / 1000  # the p99 cycle, and 10 % headroom
+        return (
+            f"overrunning: {sum(self.overran)} of the last {len(self.overran)} cycles late, "
+            f"cycle p99 {1000 * p99_s:.1f} ms against a period of {1000 * self.period_s:.1f} "
+            f"ms; set loop.period_s >= {needed_s:g}"
+        )
 
     def cycle_p99_ms(self) -> float:
         return round(1000 * _percentiles(self.durations_s, 0.99)[0], 3)
@@ -75,6 +112,9 @@ class LoopStats:
             "skipped_periods": self.skipped_periods,
             "cpu_ms_per_cycle": round(1000 * self.cpu_s / self.cycles, 3) if self.cycles else 0.0,
             "step_timeouts": self.step_timeouts,
+            "overrun_fraction": round(self.overrun_fraction(), 3),
+            "overrunning": self.overrun_text(),
+            "refused_goals": self.refused_goals,
         }
 
 
@@ -157,13 +197,13 @@ class Report:
             "torque": "on" if snap.torque_on else "off",
             "estop": self._latch.as_dict(),
             "learning": None if relearn.learn_job is None else relearn.learn_job.as_dict(),
-            "failures": snap.failures,
+            **BoundedLog.newest_of(snap.failures).as_status("failures"),
             "step_end_cycles": list(snap.step_end_cycles),
-            "resumes": relearn.resumes,
+            **relearn.resumes.as_status("resumes"),
             "refinement": None if relearn.refiner is None else relearn.refiner.as_dict(),
-            "refinements": relearn.refinements,
+            **relearn.refinements.as_status("refinements"),
             "refine_unavailable": relearn.refine_error,
-            "step_faults": self._faults.as_list(),
+            **self._faults.as_status(),
             "gait_files_ignored": relearn.state_errors,
             "odometry_mm": round(snap.odometry_mm, 2),
             "speed_mm_per_s": snap.speed_mm_per_s,
@@ -227,6 +267,9 @@ class Report:
                 f"{snap.state.value}, {snap.odometry_mm:.0f} mm, "
                 f"cycle p99 {loop_stats['cycle_p99_ms']:.1f} ms"
             )
+            overrunning = self._stats.overrun_text()
+            if overrunning is not None:
+                text = f"{text}; {overrunning}"
             if self._latch.latched:
                 text = f"{self._latch.status_text()}; {text}"
             if link.lost:

@@ -5,8 +5,9 @@ reads of the read schedule (``controller.daemon.schedule``); the segments' angle
 grips are updated from the replies, the odometer integrates the measured motion, and the gait
 executor chooses the next goals. A cycle that ends after the next deadline is an overrun: the
 loop skips ahead by whole periods rather than bursting to catch up. The watchdog is pinged only
-from here, and only while the loop keeps its deadlines, so a stalled loop stops the pings and
-systemd restarts the daemon.
+from here, after a cycle that ended within WATCHDOG_MAX_LATENESS_S (or two periods, if longer)
+of its deadline: it follows the loop's progress, so a loop that overruns but keeps cycling is
+alive, and a stalled one (no cycle ends) stops the pings and systemd aborts and restarts it.
 
 States: ``idle`` (torque on, holding the angles it has), ``walking`` (a gait), ``holding``
 (stopped after finishing a step: the segments that grip keep gripping), ``estop`` (torque off on
@@ -63,7 +64,7 @@ from controller.daemon.relearn import RelearnSupervisor, relearned
 from controller.daemon.report import STATS_WINDOW, LoopStats, Report
 from controller.daemon.schedule import ReadSchedule
 from controller.daemon.sdnotify import Notifier
-from controller.daemon.state import LOGGER, REST_DEG, Snapshot, State
+from controller.daemon.state import LOGGER, REST_DEG, BoundedLog, Snapshot, State
 from controller.robot.health import Failure, HealthMonitor
 from controller.robot.odometry import Odometer
 from controller.robot.segments import RobotConfig, ServoMap, make_segments
@@ -86,8 +87,13 @@ SPIN_S = 0.0015
 #: How far beyond the wall a gripping segment presses while the robot holds (segment degrees):
 #: enough current to stay over the grip threshold, far from stall.
 HOLD_PRESS_DEG = 8.0
-#: The watchdog is not pinged while the loop's last this many cycles all overran.
-WATCHDOG_OVERRUN_STREAK = 3
+#: The watchdog is pinged after a cycle that ended no later than this after its deadline (or two
+#: periods, if that is longer): a loop that completes its cycles with a bounded lateness is alive
+#: and pings, however many of them overran; a stalled one completes none and does not.
+WATCHDOG_MAX_LATENESS_S = 0.5
+#: How long the safe stop at an unexpected exit may take on the bus (s): the writes are a few
+#: milliseconds, and a dead line must not keep a crashing daemon from exiting.
+SAFE_STOP_TIMEOUT_S = 2.0
 
 
 def model_params(config: Config) -> RobotParams:
@@ -105,6 +111,7 @@ def servo_map_of(robot: RobotConfig) -> ServoMap:
         robot.signs,
         {sid: robot.sign_of(sid) for sid in ids},
         {sid: robot.offset_of(sid) for sid in ids},
+        (robot.geometry.min_angle_deg, robot.geometry.max_angle_deg),
     )
 
 
@@ -226,7 +233,8 @@ class Runtime:
         self.torque_on = False
         self.goal_angles: list[float] | None = None  # None: nothing commanded yet
         self._pending_failures: list[Failure] = []
-        self.failure_log: list[dict[str, Any]] = []
+        self._refusing_goals = False
+        self.failure_log: BoundedLog[dict[str, Any]] = BoundedLog()
         self.step_end_cycles: collections.deque[int] = collections.deque(maxlen=STATS_WINDOW)
         # the loop and its clock
         self._stopping = asyncio.Event()
@@ -301,19 +309,64 @@ class Runtime:
         self._clock_released.set()
 
     async def shutdown(self) -> None:
-        """The safe stop at SIGTERM: hold by gripping (torque stays on) or relax, per config."""
+        """The safe stop at SIGTERM, per ``safety.on_shutdown``: ``hold``: the light hold (every
+        working segment stops where it stands; one that grips keeps a light press, at most
+        HOLD_PRESS_DEG beyond its angle, far from stall), sent before the daemon exits, torque
+        on; ``relax``: torque off. Estopped (or latched): torque off whatever it says."""
         await self.relearn.shutdown()
         await self.link.stop_reopening()
         on_shutdown = self.config.safety.on_shutdown
-        if self.link.lost:
-            log.warning("shutdown_while_bus_lost", hint="the servos keep their last goals")
-        elif on_shutdown == "relax" or self.state is State.ESTOP or self.latch.latched:
-            try:
+        done = "nothing sent"
+        try:
+            if self.link.lost:
+                log.warning("shutdown_while_bus_lost", hint="the servos keep their last goals")
+            elif on_shutdown == "relax" or self.state is State.ESTOP or self.latch.latched:
                 await self._torque_off()
-            except BusLostError as exc:
-                log.error("shutdown_without_bus", error=str(exc))
-        # "hold": the servos keep their last goals with torque on; the robot stays gripping.
-        log.info("shutdown", mode=on_shutdown, state=self.state.value)
+                done = "torque off on every servo"
+            elif self.torque_on and self.goal_angles is not None:
+                self._stand_still()
+                goals = self._goals(self.goal_angles)
+                if goals:
+                    await self.bus.write_goals(goals)
+                done = "light hold sent, torque on"
+        except BusLostError as exc:
+            log.error("shutdown_without_bus", error=str(exc))
+        log.info("shutdown", mode=on_shutdown, state=self.state.value, done=done)
+
+    def _stand_still(self) -> None:
+        """Goals for a robot left alone: every working segment where it stands, the gripping
+        ones with the light hold's press. Walking stops."""
+        if self.state in (State.WALKING, State.RELEARNING):
+            self.state = State.HOLDING
+        self.relearn.cancel_learning()
+        self._relaxing = False
+        self.executor.done = True
+        if self.goal_angles is None:
+            return
+        for k in self.working:
+            segment = self.segments[k]
+            if math.isnan(segment.angle_deg):
+                continue
+            if segment.gripping:
+                self.goal_angles[k] = min(self.goal_angles[k], segment.angle_deg + HOLD_PRESS_DEG)
+            else:
+                self.goal_angles[k] = segment.angle_deg
+
+    async def emergency_stop(self, why: str) -> bool:
+        """After an unexpected failure of the loop: torque off on every servo, best effort and
+        within SAFE_STOP_TIMEOUT_S, without waiting for a torque-on under way. True if sent."""
+        if self.link.lost:
+            log.error(
+                "emergency_stop_without_bus", why=why, hint="the servos keep their last goals"
+            )
+            return False
+        try:
+            await asyncio.wait_for(self._torque_off(), SAFE_STOP_TIMEOUT_S)
+        except Exception as exc:  # best effort: the daemon is exiting anyway
+            log.error("emergency_stop_failed", why=why, error=f"{type(exc).__name__}: {exc}")
+            return False
+        log.warning("emergency_stop", why=why, done="torque off on every servo")
+        return True
 
     async def _torque_off(self) -> None:
         await self.bus.write_register(
@@ -390,16 +443,18 @@ class Runtime:
             stats.cpu_s += time.thread_time() - cpu0
             stats.durations_s.append(ended - started)
             stats.jitters_s.append(max(0.0, started - next_s))
-            next_s += period
+            deadline_s = next_s = next_s + period
             if ended > next_s:
                 skipped = math.floor((ended - next_s) / period) + 1
                 stats.overruns += 1
                 stats.skipped_periods += skipped
                 stats.overrun_streak += 1
+                stats.overran.append(True)
                 next_s += skipped * period
             else:
                 stats.overrun_streak = 0
-            self._after_cycle(ended)
+                stats.overran.append(False)
+            self._after_cycle(ended, ended - deadline_s)
             if not self.ready.is_set():
                 self.ready.set()
             if lockstep and not self._clock_released.is_set():
@@ -414,11 +469,12 @@ class Runtime:
                 await asyncio.wait({refining})
                 next_s = loop.time()
 
-    def _after_cycle(self, now_s: float) -> None:
+    def _after_cycle(self, now_s: float, late_s: float) -> None:
+        """After a cycle that ended at ``now_s``, ``late_s`` after its deadline (<= 0: on time)."""
         notifier = self.notifier
         if notifier is not None and notifier.watchdog_interval_s is not None:
-            healthy = self.stats.overrun_streak < WATCHDOG_OVERRUN_STREAK
-            if healthy and now_s - self._last_ping_s >= notifier.watchdog_interval_s:
+            progressing = late_s <= max(WATCHDOG_MAX_LATENESS_S, 2 * self.period_s)
+            if progressing and now_s - self._last_ping_s >= notifier.watchdog_interval_s:
                 notifier.watchdog()
                 self._last_ping_s = now_s
         self.report.after_cycle(now_s, self.snapshot)
@@ -437,7 +493,7 @@ class Runtime:
 
     async def _cycle(self, now_s: float) -> None:
         if self.torque_on and self.goal_angles is not None:
-            goals = self.servo_map.goals_deg(self.goal_angles, self.working)
+            goals = self._goals(self.goal_angles)
             if goals:
                 await self.bus.write_goals(goals)
         if not await self.schedule.read(self.stats.cycles):
@@ -464,6 +520,23 @@ class Runtime:
         if self._pending_failures:
             failures, self._pending_failures = self._pending_failures, []
             await self._react(failures)
+
+    def _goals(self, angles_deg: list[float]) -> dict[int, float]:
+        """The working segments' servo goals for ``angles_deg``, clamped to the geometry's
+        limits; a segment whose goal is not finite (a bug upstream) is held where its servos
+        were last sent, and the first cycle of each such spell logs it."""
+        unusable = self.servo_map.unusable(angles_deg, self.working)
+        if unusable:
+            self.stats.refused_goals += 1
+            if not self._refusing_goals:
+                log.error(
+                    "goal_not_finite",
+                    segments=unusable,
+                    goals=[str(angles_deg[k]) for k in unusable],
+                    done="those segments keep their last goal",
+                )
+        self._refusing_goals = bool(unusable)
+        return self.servo_map.goals_deg(angles_deg, self.working)
 
     # ------------------------------------------------------------------------- step advance
 

@@ -12,8 +12,9 @@ logged once per outage rather than once per watchdog ping.
 
 The watchdog applies to this process only if ``$WATCHDOG_USEC`` is set and ``$WATCHDOG_PID`` is
 unset or names this process (a child that inherited the environment must not think it is
-watched); :attr:`Notifier.watchdog_interval_s` is then the ping interval (half the timeout, as
-sd_watchdog_enabled(3) recommends), else None.
+watched); :attr:`Notifier.watchdog_interval_s` is then the ping interval, else None: a quarter of
+the timeout (sd_watchdog_enabled(3) asks for half at most), so that a ping after a late cycle still
+comes well inside half the timeout and a lost datagram costs no restart.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ log = structlog.get_logger(__name__)
 #: systemd reads at most this many bytes of one notification (NOTIFY_BUFFER_MAX); a STATUS text
 #: is cut well below it so that it never takes the other fields of its message with it.
 STATUS_MAX_CHARS: Final = 1024
+#: Pings per watchdog timeout (WATCHDOG_USEC): the loop pings every timeout / this.
+WATCHDOG_PINGS_PER_TIMEOUT: Final = 4
 
 _FIELD_NAME = re.compile(r"[A-Z][A-Z0-9_]*\Z")
 # Control characters would end the assignment (a newline starts another one) or garble the
@@ -131,10 +134,11 @@ class Notifier:
 
     @property
     def watchdog_interval_s(self) -> float | None:
-        """How often to call :meth:`watchdog` (half the timeout), or None when not watched."""
+        """How often to call :meth:`watchdog` (a quarter of the timeout), or None when not
+        watched."""
         if self._watchdog_usec is None:
             return None
-        return self._watchdog_usec / 2 / 1_000_000
+        return self._watchdog_usec / WATCHDOG_PINGS_PER_TIMEOUT / 1_000_000
 
     def ready(self, status: str | None = None) -> bool:
         """Startup is finished (the bus is up): ``READY=1``, with a status line if given."""

@@ -23,8 +23,24 @@ Error codes (:class:`~wormcore.wire.ErrorCode`): ``bad_json`` (not UTF-8 or not 
 ``unknown_command`` (the message lists the known ones), the handlers' own (``bad_args``,
 ``refused``, ``not_sim``, ``sim_unreachable``, raised as :class:`~wormcore.wire.CommandError`),
 ``internal`` (a handler bug: logged with its traceback, the daemon keeps serving),
-``line_too_long`` (then the connection is closed) and ``busy`` (more than ``max_clients``
-connections: the newcomer gets this one line and is closed).
+``line_too_long`` (then the connection is closed), ``busy`` (more than ``max_clients``
+connections: the newcomer gets this one line and is closed) and ``forbidden`` for a command the
+client's role may not send (:data:`ROLE_REFUSAL_CODE`).
+
+Roles (:class:`Roles`, the config's ``socket.operator_group`` and ``socket.observer_group``):
+the socket file's permissions decide who may connect; the role decides what a connection may
+send. Without an operator group every client is an operator (the socket's permissions alone
+decide, as before roles existed). With one, a client is an *operator* (every command) when its
+uid is 0 or the daemon's own, or it is in the operator group (the gid SO_PEERCRED reports, the
+user's primary group, or the group's member list); else an *observer* (:data:`OBSERVER_COMMANDS`:
+status, watch, gaits, estop) when it is in the observer group; else an *outsider*, which may send
+only ``estop``. ``estop`` is never refused for a role and never waits for a group lookup: whoever
+can reach the robot's socket must be able to stop it. The role is looked up once per connection,
+at its first command that needs it, in a thread of its own (a slow name service stalls neither
+the control loop nor an estop); a lookup that fails or takes longer than
+:data:`ROLE_LOOKUP_TIMEOUT_S` counts as an outsider's for that command (fail closed) and is tried
+again at the next one. Every refusal is logged at info with the client's uid and pid. The hello
+line goes to every connection, whatever its role (it lists every command the daemon knows).
 
 Nothing a client does can stall the daemon: replies are written with a per-client timeout (a
 client that stops reading is disconnected), and :meth:`ControlServer.publish` never waits: it
@@ -37,14 +53,19 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import dataclasses
+import grp
 import json
 import math
 import os
+import pwd
 import socket
 import stat
 import struct
 import time
 from collections.abc import Awaitable, Callable, Collection, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, Final, TypeAlias
 
@@ -78,6 +99,14 @@ OBSERVING: Final = frozenset({"status", "gaits", WATCH})
 ESTOP: Final = "estop"
 #: How long a client over a limit has to send its first line (an estop is carried out).
 BUSY_READ_S: Final = 1.0
+#: What an observer may send (in the order refusals list them); an outsider only ``estop``.
+OBSERVER_COMMANDS: Final = (ESTOP, "status", WATCH, "gaits")
+#: How long looking up a client's groups may take before the command counts as an outsider's.
+ROLE_LOOKUP_TIMEOUT_S: Final = 2.0
+#: The code of a command refused for the client's role. ``wormcore.wire.ErrorCode`` has no code
+#: of its own for that yet (a ``FORBIDDEN = "forbidden"`` would be one); until it has, this is
+#: ``refused``, told apart from a refusal by the robot's state by its message.
+ROLE_REFUSAL_CODE: Final = ErrorCode.FORBIDDEN
 
 
 class AlreadyRunningError(WormdError):
@@ -128,19 +157,157 @@ class _Client:
         self.next_due_s = 0.0
         self.uid: int | None = None  # the connecting process's (SO_PEERCRED)
         self.peer: dict[str, int] = {}
+        self.credentials: PeerCredentials | None = None
+        self.role: Role | None = None  # looked up at the first command that needs it
 
 
-def _peer(writer: asyncio.StreamWriter) -> dict[str, int]:
-    """The connecting process (Linux SO_PEERCRED), for the logs."""
+@dataclasses.dataclass(frozen=True)
+class PeerCredentials:
+    """Who is at the other end of a connection, as the kernel saw it when it connected."""
+
+    pid: int
+    uid: int
+    gid: int  # the effective gid at connect time: usually the user's primary group
+
+    def log_fields(self) -> dict[str, int]:
+        return {"peer_pid": self.pid, "peer_uid": self.uid}
+
+
+#: The credentials of a connection's peer, or None when they cannot be had.
+PeerOf: TypeAlias = Callable[[asyncio.StreamWriter], PeerCredentials | None]
+
+
+def peer_credentials(writer: asyncio.StreamWriter) -> PeerCredentials | None:
+    """The connecting process (Linux SO_PEERCRED), for the logs and the role."""
     sock = writer.get_extra_info("socket")
     if sock is None or not hasattr(socket, "SO_PEERCRED"):
-        return {}
+        return None
     try:
         raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
     except OSError:
-        return {}
-    pid, uid, _gid = struct.unpack("3i", raw)
-    return {"peer_pid": pid, "peer_uid": uid}
+        return None
+    pid, uid, gid = struct.unpack("3i", raw)
+    return PeerCredentials(pid=pid, uid=uid, gid=gid)
+
+
+class Role(StrEnum):
+    """What a connection may send (see the module docstring)."""
+
+    OPERATOR = "operator"  # every command
+    OBSERVER = "observer"  # OBSERVER_COMMANDS
+    OUTSIDER = "outsider"  # estop only
+
+
+#: ``grp.getgrnam`` and ``pwd.getpwuid``, or fakes of them (both raise KeyError for no such entry).
+GroupLookup: TypeAlias = Callable[[str], grp.struct_group]
+UserLookup: TypeAlias = Callable[[int], pwd.struct_passwd]
+
+
+@dataclasses.dataclass(frozen=True)
+class Roles:
+    """Which group is which role; the default (no groups) makes every client an operator.
+
+    ``operator_group`` and ``observer_group`` are group names (the config's ``socket`` keys;
+    the config checks that they exist); ``daemon_uid`` is an operator like root (the daemon's
+    own user may always drive it). ``getgrnam`` and ``getpwuid`` are the machine's group and
+    user database, replaceable so that tests need no real groups. Groups are looked up at each
+    role lookup, not once, so that a user added to a group gets the role at their next connection
+    without restarting the daemon.
+    """
+
+    operator_group: str | None = None
+    observer_group: str | None = None
+    daemon_uid: int = dataclasses.field(default_factory=os.getuid)
+    getgrnam: GroupLookup = grp.getgrnam
+    getpwuid: UserLookup = pwd.getpwuid
+
+    def __post_init__(self) -> None:
+        if self.observer_group is not None and self.operator_group is None:
+            raise ValueError(
+                "an observer group needs an operator group: without one every client is an operator"
+            )
+        if self.observer_group is not None and self.observer_group == self.operator_group:
+            raise ValueError(f"group {self.observer_group!r} cannot be both operator and observer")
+
+    def needs_lookup(self, peer: PeerCredentials | None) -> bool:
+        """Whether :meth:`role_of` would consult the group database (which can be slow)."""
+        return not (self.operator_group is None or peer is None or peer.uid in self._superusers)
+
+    @property
+    def _superusers(self) -> tuple[int, int]:
+        return (0, self.daemon_uid)
+
+    def role_of(self, peer: PeerCredentials | None) -> Role:
+        """The role of a connection's peer. An unknown peer (no credentials) is an outsider
+        when there is an operator group: what cannot be checked is not trusted."""
+        if self.operator_group is None:
+            return Role.OPERATOR
+        if peer is None:
+            return Role.OUTSIDER
+        if peer.uid in self._superusers:
+            return Role.OPERATOR
+        try:
+            user: pwd.struct_passwd | None = self.getpwuid(peer.uid)
+        except KeyError:
+            user = None  # a uid with no passwd entry (a container's): only its gid counts
+        if self._is_member(self.operator_group, peer, user):
+            return Role.OPERATOR
+        if self.observer_group is not None and self._is_member(self.observer_group, peer, user):
+            return Role.OBSERVER
+        return Role.OUTSIDER
+
+    def _is_member(
+        self, group_name: str, peer: PeerCredentials, user: pwd.struct_passwd | None
+    ) -> bool:
+        """In the group by the gid it connected with, its primary group, or the member list
+        (SO_PEERCRED tells only the one gid, not the process's supplementary groups)."""
+        try:
+            group = self.getgrnam(group_name)
+        except KeyError:
+            log.warning("a role's group no longer exists; it has no members", group=group_name)
+            return False
+        if peer.gid == group.gr_gid:
+            return True
+        return user is not None and (user.pw_gid == group.gr_gid or user.pw_name in group.gr_mem)
+
+    def allowed(self, role: Role) -> frozenset[str] | None:
+        """The commands ``role`` may send; None: all of them."""
+        if role is Role.OPERATOR:
+            return None
+        return frozenset(OBSERVER_COMMANDS if role is Role.OBSERVER else (ESTOP,))
+
+    def refusal(
+        self, cmd: str, role: Role | None, peer: PeerCredentials | None, why: str = ""
+    ) -> str:
+        """Why ``cmd`` is refused to ``peer`` (role None: the lookup failed, ``why``), and what
+        would be allowed: one line for the user, naming the groups to ask to be put in."""
+        operators = repr(self.operator_group)
+        who = f"uid {peer.uid}" if peer is not None else "this client"
+        if role is Role.OBSERVER:
+            return (
+                f"{who} is an observer (group {self.observer_group!r}): {cmd!r} needs the "
+                f"operator group {operators}; {', '.join(OBSERVER_COMMANDS)} are allowed"
+            )
+        if role is None:
+            return (
+                f"the groups of {who} could not be looked up ({why}): {cmd!r} needs the "
+                f"operator group {operators}; only estop is allowed until they can be; try again"
+            )
+        if peer is None:
+            return (
+                f"wormd cannot tell who this client is (no peer credentials): {cmd!r} needs the "
+                f"operator group {operators}; only estop is allowed"
+            )
+        if self.observer_group is None:
+            return (
+                f"{who} is not in the operator group {operators}: {cmd!r} needs it; "
+                f"only estop is allowed"
+            )
+        needs = "one of them" if cmd in OBSERVER_COMMANDS else "the operator group"
+        return (
+            f"{who} is in neither the operator group {operators} nor the observer group "
+            f"{self.observer_group!r}: {cmd!r} needs {needs}; only estop is allowed"
+        )
 
 
 class ControlServer:
@@ -148,8 +315,9 @@ class ControlServer:
 
     ``handler`` answers every command in ``commands`` except ``watch``, which the server answers
     itself (it is always known). ``hello`` adds fields to the hello line (it cannot change
-    ``event`` or ``version``). ``mode`` is the socket's permission bits. Use from one event loop:
-    :meth:`publish` must be called in the loop's thread.
+    ``event`` or ``version``). ``mode`` is the socket's permission bits; ``roles`` what each
+    client may send (the default: everything). Use from one event loop: :meth:`publish` must be
+    called in the loop's thread.
     """
 
     def __init__(
@@ -165,10 +333,13 @@ class ControlServer:
         write_timeout_s: float = WRITE_TIMEOUT_S,
         max_clients_per_uid: int | None = None,
         idle_timeout_s: float | None = None,
+        roles: Roles | None = None,
+        peer_of: PeerOf = peer_credentials,
     ) -> None:
         """``max_clients_per_uid``: connections one user may hold (None: ``max_clients``);
         ``idle_timeout_s``: a client that is not watching and sends no complete line for this
-        long is disconnected (None: never)."""
+        long is disconnected (None: never); ``roles``: None is ``Roles()``, every client an
+        operator; ``peer_of``: a connection's credentials (SO_PEERCRED; tests fake them)."""
         if max_clients < 1:
             raise ValueError(f"max_clients must be >= 1, got {max_clients}")
         if max_clients_per_uid is not None and max_clients_per_uid < 1:
@@ -188,6 +359,9 @@ class ControlServer:
         self.write_timeout_s = write_timeout_s
         self._handler = handler
         self._hello = hello
+        self._roles = roles if roles is not None else Roles()
+        self._peer_of = peer_of
+        self._lookups: ThreadPoolExecutor | None = None  # made at the first group lookup
         self._known = frozenset(commands) | {WATCH}
         self._server: asyncio.Server | None = None
         self._identity: tuple[int, int] | None = None  # (st_dev, st_ino) of the socket we bound
@@ -203,6 +377,11 @@ class ControlServer:
         self._idle_timeouts = 0
         self._published = 0
         self._unencodable_events = 0
+        self._refused_by_role = 0
+
+    @property
+    def roles(self) -> Roles:
+        return self._roles
 
     @property
     def known_commands(self) -> frozenset[str]:
@@ -371,6 +550,8 @@ class ControlServer:
             await asyncio.gather(*tasks, return_exceptions=True)
         if self._server is not None:
             await self._server.wait_closed()
+        if self._lookups is not None:
+            self._lookups.shutdown(wait=False, cancel_futures=True)  # a stuck lookup is left
         self._unlink_if_ours()
         log.info("socket API closed", path=str(self.path))
 
@@ -380,7 +561,8 @@ class ControlServer:
         if self._closing:
             writer.transport.abort()
             return
-        peer = _peer(writer)
+        credentials = self._peer_of(writer)
+        peer = credentials.log_fields() if credentials is not None else {}
         uid = peer.get("peer_uid")
         same_user = sum(1 for c in self._clients if uid is not None and c.uid == uid)
         if len(self._clients) >= self.max_clients or same_user >= self.max_clients_per_uid:
@@ -396,6 +578,7 @@ class ControlServer:
         self._connections += 1
         client = _Client(self._connections, reader, writer)
         client.uid = uid
+        client.credentials = credentials
         client.task = asyncio.current_task()
         self._clients[client] = None
         log.debug("client connected", client=client.number, **peer)
@@ -488,7 +671,7 @@ class ControlServer:
             if not line.strip():
                 continue
             self._requests += 1
-            reply, watch_interval_s = await self._answer(line, client.peer)
+            reply, watch_interval_s = await self._answer(line, client.peer, client)
             data = self._encode_reply(reply)
             if client.writer.is_closing():
                 raise _ClientGoneError
@@ -534,10 +717,12 @@ class ControlServer:
     # ---- requests ------------------------------------------------------------------------
 
     async def _answer(
-        self, line: bytes, peer: Mapping[str, int] | None = None
+        self, line: bytes, peer: Mapping[str, int] | None = None, client: _Client | None = None
     ) -> tuple[dict[str, Any], float | None]:
         """The reply to one line, and the watch interval if it started watching. A command
-        that can change the robot is logged at info with ``peer`` (the client's uid and pid)."""
+        that can change the robot is logged at info with ``peer`` (the client's uid and pid).
+        ``client``'s role decides what it may send (None: no check; a client over a limit is
+        answered only an estop, which every role may send)."""
         try:
             text = line.decode("utf-8")
         except UnicodeDecodeError as exc:
@@ -574,6 +759,11 @@ class ControlServer:
         if cmd not in self._known:
             message = f"unknown command {cmd!r}; known: {', '.join(sorted(self._known))}"
             return self._error(request_id, ErrorCode.UNKNOWN_COMMAND, message), None
+        if client is not None and cmd != ESTOP:  # an estop never waits for a lookup
+            refusal = await self._refusal(client, cmd)
+            if refusal is not None:
+                self._refused_by_role += 1
+                return self._error(request_id, ROLE_REFUSAL_CODE, refusal), None
         if cmd == WATCH:
             return self._answer_watch(request_id, args)
         if cmd not in OBSERVING:
@@ -587,6 +777,49 @@ class ControlServer:
             log.exception("command handler failed", cmd=cmd)
             return self._internal(request_id, cmd, exc), None
         return {"id": request_id, "ok": True, "result": result}, None
+
+    async def _refusal(self, client: _Client, cmd: str) -> str | None:
+        """None when ``client``'s role may send ``cmd``, else the refusal's message (logged)."""
+        why = ""
+        if client.role is None:
+            try:
+                client.role = await self._role_of(client.credentials)
+            except TimeoutError:
+                why = f"no answer from the name service in {ROLE_LOOKUP_TIMEOUT_S:g} s"
+            except Exception as exc:
+                log.exception("looking up a client's groups failed", **client.peer)
+                why = f"{type(exc).__name__}: {exc}"
+            else:
+                log.debug(
+                    "client role",
+                    client=client.number,
+                    role=client.role.value,
+                    gid=client.credentials.gid if client.credentials is not None else None,
+                    **client.peer,
+                )
+        role = client.role
+        allowed = self._roles.allowed(role) if role is not None else frozenset({ESTOP})
+        if allowed is None or cmd in allowed:
+            return None
+        log.info(
+            "command refused for the client's role",
+            cmd=cmd,
+            role=role.value if role is not None else "unknown",
+            reason=why or None,
+            **client.peer,
+        )
+        return self._roles.refusal(cmd, role, client.credentials, why)
+
+    async def _role_of(self, credentials: PeerCredentials | None) -> Role:
+        """The role, from the group database in a thread of its own when it is needed: one
+        worker, so a hung name service ties up that thread only, never the loop's executor."""
+        if not self._roles.needs_lookup(credentials):
+            return self._roles.role_of(credentials)
+        if self._lookups is None:
+            self._lookups = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wormd-roles")
+        loop = asyncio.get_running_loop()
+        lookup = loop.run_in_executor(self._lookups, self._roles.role_of, credentials)
+        return await asyncio.wait_for(lookup, ROLE_LOOKUP_TIMEOUT_S)
 
     def _answer_watch(
         self, request_id: Any, args: dict[str, Any]
@@ -725,4 +958,5 @@ class ControlServer:
             "idle_timeouts": self._idle_timeouts,
             "published_events": self._published,
             "unencodable_events": self._unencodable_events,
+            "refused_by_role": self._refused_by_role,
         }

@@ -270,6 +270,10 @@ class ServoMap:
     ids: tuple[tuple[int, ...], ...]
     signs: Mapping[int, int]
     offsets_deg: Mapping[int, float]
+    #: The segment angles a goal may ask for (segment degrees, the robot's geometry's
+    #: ``min_angle_deg``, ``max_angle_deg``): every goal is clamped into them before it becomes a
+    #: servo position, whatever computed it (a gait file, a search for the wall, a hold).
+    limits_deg: tuple[float, float] = (-math.inf, math.inf)
     #: Each servo's calibration (``wormcore.layout.JointCalibration``), from signs and offsets.
     calibration: Mapping[int, JointCalibration] = field(init=False, repr=False, compare=False)
 
@@ -285,6 +289,9 @@ class ServoMap:
             for sid in flat
         }
         object.__setattr__(self, "calibration", calibration)
+        low, high = self.limits_deg
+        if math.isnan(low) or math.isnan(high) or not low < high:
+            raise ValueError(f"angle limits must be low < high, got {self.limits_deg}")
 
     @classmethod
     def default(cls, n_segments: int) -> ServoMap:
@@ -299,6 +306,7 @@ class ServoMap:
         slot_signs: Sequence[int] = DEFAULT_SIGNS,
         sign_overrides: Mapping[int, int] | None = None,
         offsets_deg: Mapping[int, float] | None = None,
+        limits_deg: tuple[float, float] = (-math.inf, math.inf),
     ) -> ServoMap:
         """A map from per-segment IDs, the default sign per slot and per-servo overrides."""
         overrides = dict(sign_overrides or {})
@@ -309,7 +317,8 @@ class ServoMap:
             for segment in segments
             for slot, sid in enumerate(segment)
         }
-        return cls(segments, signs, {sid: float(offsets.get(sid, 0.0)) for sid in signs})
+        offsets_by_id = {sid: float(offsets.get(sid, 0.0)) for sid in signs}
+        return cls(segments, signs, offsets_by_id, limits_deg)
 
     @property
     def n_segments(self) -> int:
@@ -336,9 +345,25 @@ class ServoMap:
     def goals_deg(
         self, angles_deg: Sequence[float], segments: Sequence[int] | None = None
     ) -> dict[int, float]:
-        """Goal positions of the servos of ``segments`` (default all) for segment angles."""
+        """Goal positions of the servos of ``segments`` (default all) for segment angles, each
+        angle clamped into ``limits_deg``; a segment whose angle is not finite gets no goal (its
+        servos keep the one they have: see :meth:`unusable`)."""
         chosen = range(self.n_segments) if segments is None else segments
-        return {sid: self.servo_goal_deg(sid, angles_deg[k]) for k in chosen for sid in self.ids[k]}
+        low, high = self.limits_deg
+        goals: dict[int, float] = {}
+        for k in chosen:
+            angle = angles_deg[k]
+            if not math.isfinite(angle):
+                continue
+            angle = min(max(angle, low), high)
+            for sid in self.ids[k]:
+                goals[sid] = self.calibration[sid].servo_deg(angle)
+        return goals
+
+    @staticmethod
+    def unusable(angles_deg: Sequence[float], segments: Sequence[int]) -> list[int]:
+        """The segments of ``segments`` whose goal angle is not finite (goals_deg skips them)."""
+        return [k for k in segments if not math.isfinite(angles_deg[k])]
 
 
 @dataclass

@@ -24,6 +24,7 @@ accept exactly these argument names; an argument in brackets is sent only when g
     wormctl relax                         {"cmd": "relax", "args": {}}
     wormctl gaits                         {"cmd": "gaits", "args": {}}
     wormctl learn [--budget-s S]          {"cmd": "learn", "args": {["budget_s": number>0]}}
+    wormctl learn cancel                  {"cmd": "learn", "args": {"action": "cancel"}}
     wormctl watch [--hz X] [--count N]    {"cmd": "watch", "args": {["hz": number>0]}}
     wormctl fault inject TARGET KIND [--segment] [--duration-s S] [--at-step N]
                          [--param NAME=VALUE ...]
@@ -45,10 +46,20 @@ without a target clears every fault. Fault injection exists only on the simulato
 one, or a ``wormsim --pty --control PATH`` named by ``sim.control_socket`` (``not_sim``
 otherwise; ``sim_unreachable`` when that socket does not answer).
 
+``learn cancel`` stops the learning run under way: the ``learn`` command's, or a relearning run
+after a failure (the robot then holds, state ``holding``, and ``walk`` learns again); its worker
+is gone when the answer comes, nothing is kept. It prints one line; with no run under way it is
+refused (exit 1).
+
+``status`` lists the newest entries of ``failures``, ``resumes``, ``refinements`` and
+``step_faults`` (20 of each, ``controller.daemon.state.STATUS_LOG_LIMIT``) beside
+``<key>_total`` and ``<key>_dropped``; it prints a line saying how many older ones were left out.
+
 ``estop`` latches, in memory and across restarts of the daemon (a latch file in its runtime
 directory): until ``arm``, ``walk``, ``relax``, ``learn`` and ``health clear`` are refused with
-``estopped``. ``arm`` clears the latch (the state goes from ``estop`` to ``idle``, torque stays off
-until ``walk`` or ``relax``); arming a daemon that is not estopped does nothing and says so.
+``estopped`` (``learn cancel`` is not: it only makes things safer). ``arm`` clears the latch (the
+state goes from ``estop`` to ``idle``, torque stays off until ``walk`` or ``relax``); arming a
+daemon that is not estopped does nothing and says so.
 
 ``watch`` is answered by the server itself (see :mod:`controller.daemon.server`): after its
 reply every telemetry event follows as one line; ``--count N`` stops after N events, Ctrl-C at
@@ -341,6 +352,11 @@ _STATUS_KEYS: Final = frozenset(
         "resumes",
     }
 )
+#: The logs status bounds (the newest entries), each beside ``<key>_total`` and ``<key>_dropped``.
+_STATUS_LOGS: Final = ("failures", "resumes", "refinements", "step_faults")
+_STATUS_COUNT_KEYS: Final = frozenset(
+    f"{key}_{count}" for key in _STATUS_LOGS for count in ("total", "dropped")
+)
 
 
 #: The bus's link fields: shown on their own line while it is lost, not among the counters.
@@ -371,6 +387,18 @@ def _bus_lost_line(bus: Any) -> str | None:
     )
     last = _get(bus, "reconnect_error")
     return f"{text} (last: {_cell(last)})" if last else text
+
+
+def _left_out_line(status: Any) -> str | None:
+    """``older entries left out of status: failures 13 of 33, ...`` when a log dropped some."""
+    parts = []
+    for key in _STATUS_LOGS:
+        dropped, total = _get(status, f"{key}_dropped"), _get(status, f"{key}_total")
+        if isinstance(dropped, int) and not isinstance(dropped, bool) and dropped > 0:
+            parts.append(f"{key} {dropped} of {_cell(total)}")
+    if not parts:
+        return None
+    return f"older entries left out of status (the newest are shown): {', '.join(parts)}"
 
 
 def format_status(status: Any) -> str:
@@ -461,6 +489,9 @@ def format_status(status: Any) -> str:
                 f"kept {_cell(resume.get('kept_mm_per_step'))} (model)"
             )
         lines.append(text)
+    left_out = _left_out_line(status)
+    if left_out:
+        lines.append(left_out)
     gait = _get(status, "gait")
     if isinstance(gait, dict):
         lines.append(f"gait: {_cell(gait.get('name'))}, step {_cell(gait.get('step'))}")
@@ -493,7 +524,8 @@ def format_status(status: Any) -> str:
             bus = {k: v for k, v in bus.items() if k not in _BUS_LINK_KEYS}
         lines.append(f"bus: {_pairs(bus, known)}")
     if isinstance(status, dict):
-        lines += [f"{k}: {_cell(v)}" for k, v in status.items() if k not in _STATUS_KEYS]
+        shown = _STATUS_KEYS | _STATUS_COUNT_KEYS
+        lines += [f"{k}: {_cell(v)}" for k, v in status.items() if k not in shown]
     elif status is not None:
         lines.append(_cell(status))
     return "\n".join(lines)
@@ -635,7 +667,18 @@ def build_parser() -> OneLineParser:
     add("arm", parents=[common], help="clear a latched estop (torque stays off until walk)")
     add("relax", parents=[common], help="move every segment to its resting angle (0 deg)")
     add("gaits", parents=[common], help="the known gaits")
-    learn = add("learn", parents=[common], help="relearn a gait for the working segments")
+    learn = add(
+        "learn",
+        parents=[common],
+        help="relearn a gait for the working segments; learn cancel stops a run under way",
+    )
+    learn.add_argument(
+        "action",
+        nargs="?",
+        choices=["cancel"],
+        metavar="cancel",
+        help="cancel the learning (or relearning) run under way instead",
+    )
     learn.add_argument("--budget-s", type=positive_float, metavar="S", help="time budget")
     watch = add("watch", parents=[common], help="stream telemetry")
     watch.add_argument("--hz", type=positive_float, metavar="X", help="at most X events a second")
@@ -683,7 +726,11 @@ def build_request(ns: argparse.Namespace) -> tuple[str, dict[str, Any]]:
         if ns.steps is not None:
             args["steps"] = ns.steps
     elif command == "learn":
-        if ns.budget_s is not None:
+        if ns.action == "cancel":
+            if ns.budget_s is not None:
+                raise ValueError("learn cancel takes no --budget-s")
+            args["action"] = "cancel"
+        elif ns.budget_s is not None:
             args["budget_s"] = ns.budget_s
     elif command == "watch":
         if ns.hz is not None:
@@ -756,7 +803,17 @@ def _report_refusal(reply: dict[str, Any], as_json: bool) -> None:
     _say(sys.stderr, f"wormctl: {_error_text(reply)}")
 
 
-def _show(command: str, reply: dict[str, Any], as_json: bool) -> int:
+def format_cancelled(result: Any) -> str:
+    """``learn cancel``'s answer as one line: the daemon's detail, else what it cancelled."""
+    detail = _get(result, "detail")
+    if isinstance(detail, str) and detail:
+        return " ".join(detail.split())
+    return f"cancelled: {_cell(_get(result, 'cancelled'))}; state {_cell(_get(result, 'state'))}"
+
+
+def _show(
+    command: str, reply: dict[str, Any], as_json: bool, args: dict[str, Any] | None = None
+) -> int:
     if reply.get("ok") is not True:
         _report_refusal(reply, as_json)
         return EXIT_REFUSED
@@ -764,6 +821,8 @@ def _show(command: str, reply: dict[str, Any], as_json: bool) -> int:
         _say(sys.stdout, json.dumps(reply))
     elif command == "status":
         _say(sys.stdout, format_status(reply.get("result")))
+    elif command == "learn" and (args or {}).get("action") == "cancel":
+        _say(sys.stdout, format_cancelled(reply.get("result")))
     else:
         _say(sys.stdout, format_result(reply.get("result")))
     return EXIT_OK
@@ -788,7 +847,7 @@ def main(argv: list[str] | None = None) -> int:
         if cmd == "watch":
             return asyncio.run(_run_watch(path, args, ns.count, ns.json, timeout_s))
         reply = asyncio.run(request(path, cmd, args, timeout_s))
-        return _show(cmd, reply, ns.json)
+        return _show(cmd, reply, ns.json, args)
     except UnreachableError as exc:
         _say(sys.stderr, f"wormctl: {exc}")
         return EXIT_UNREACHABLE

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from controller.daemon.sdnotify import Notifier
+from controller.tools.safestop import DEFAULT_TIMEOUT_S
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT = REPO / "systemd" / "wormd.service"
@@ -24,6 +25,10 @@ RULES = REPO / "deploy" / "99-wormd-rs485.rules"
 EXEC_START = (
     "/opt/wormd/venv/bin/wormd --config /etc/wormd/wormd.yaml --port /dev/wormd-rs485"
     " --socket /run/wormd/wormd.sock --state-dir /var/lib/wormd"
+)
+EXEC_STOP_POST = (
+    "/opt/wormd/venv/bin/wormd-safe-stop --config /etc/wormd/wormd.yaml --port /dev/wormd-rs485"
+    " --socket /run/wormd/wormd.sock"
 )
 MAX_EXPOSURE = 3.0
 
@@ -79,10 +84,12 @@ def test_notify_watchdog_and_restart(unit):
     assert one(unit, "Install", "WantedBy") == "multi-user.target"
 
 
-def test_the_loop_pings_at_half_the_watchdog(unit):
+def test_the_loop_pings_within_half_the_watchdog(unit):
+    # sd_watchdog_enabled(3): ping at half the timeout at most (sdnotify.py pings more often)
     watchdog_s = float(one(unit, "Service", "WatchdogSec"))
     environment = {"WATCHDOG_USEC": str(round(watchdog_s * 1_000_000))}
-    assert Notifier.from_environment(environment).watchdog_interval_s == watchdog_s / 2
+    interval_s = Notifier.from_environment(environment).watchdog_interval_s
+    assert interval_s is not None and 0 < interval_s <= watchdog_s / 2
 
 
 def test_exec_start_matches_the_directories(unit):
@@ -98,6 +105,28 @@ def test_exec_start_matches_the_directories(unit):
     assert Path(options["--state-dir"]) == Path("/var/lib") / state
     assert Path(options["--config"]).parent == Path("/etc") / configuration
     assert one(unit, "Service", "RuntimeDirectoryMode") == "0750"
+    # the estop latch (/run/wormd/estop) must outlive a restart after a crash or an abort
+    assert one(unit, "Service", "RuntimeDirectoryPreserve") == "restart"
+
+
+def options_of(command: str) -> dict[str, str]:
+    args = command.split()
+    return dict(zip(args[1::2], args[2::2], strict=True))
+
+
+def test_exec_stop_post_is_the_safe_stop_on_the_daemons_bus(unit):
+    """wormd-safe-stop after every stop (controller/tools/safestop.py): the daemon's config,
+    port and socket (whose directory holds the estop latch), and not "-"-prefixed, so that a
+    torque off it cannot confirm leaves the unit failed."""
+    exec_stop_post = one(unit, "Service", "ExecStopPost")
+    assert exec_stop_post == EXEC_STOP_POST
+    post, start = options_of(exec_stop_post), options_of(EXEC_START)
+    assert post == {key: start[key] for key in ("--config", "--port", "--socket")}
+    assert "--mode" not in post  # the default, config: it honours a clean exit's hold
+    assert "ExecStop" not in unit["Service"]  # SIGTERM is the daemon's own safe stop
+    # systemd bounds each ExecStopPost= command by TimeoutStopSec: the helper's own bound
+    # must fit inside it with room to start Python
+    assert float(one(unit, "Service", "TimeoutStopSec")) >= DEFAULT_TIMEOUT_S + 5
 
 
 def test_identity_and_devices(unit):
@@ -178,13 +207,17 @@ def systemd_analyze() -> str:
 
 
 def runnable_copy(tmp_path: Path) -> Path:
-    """The unit with ExecStart pointing at an executable that exists (verify checks it)."""
+    """The unit with ExecStart and ExecStopPost pointing at an executable that exists (verify
+    checks every command's)."""
     true = shutil.which("true")
     assert true is not None
     text = UNIT.read_text()
-    assert text.count("ExecStart=/opt/wormd/venv/bin/wormd ") == 1
+    for key, binary in (("ExecStart", "wormd"), ("ExecStopPost", "wormd-safe-stop")):
+        line = f"{key}=/opt/wormd/venv/bin/{binary} "
+        assert text.count(line) == 1, line
+        text = text.replace(line, f"{key}={true} ")
     copy = tmp_path / "wormd.service"
-    copy.write_text(text.replace("ExecStart=/opt/wormd/venv/bin/wormd ", f"ExecStart={true} "))
+    copy.write_text(text)
     return copy
 
 

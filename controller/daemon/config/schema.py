@@ -12,6 +12,7 @@ covers, the in-process simulator's URL, and what a backend is told of the config
 from __future__ import annotations
 
 import functools
+import math
 import re
 import urllib.parse
 from dataclasses import dataclass, field
@@ -209,12 +210,17 @@ def check_config(config: Config) -> None:
         )
     if loop.period_s is not None and not (bus.is_sim and not config.sim.wire_time):
         wire_s = cycle_wire_time_s(config)
-        if loop.period_s < wire_s:
+        minimum_s = wire_s * (1.0 + loop.period_margin)
+        if loop.period_s < minimum_s:
+            # a period with no headroom over the line's own time overruns every cycle (any
+            # adapter or scheduling latency pushes it over): the loop would run late for good
             raise KeyPathError(
                 ("loop", "period_s"),
-                f"{loop.period_s:g} s is shorter than one control cycle on the line "
-                f"({wire_s:.4f} s: {len(robot.all_servo_ids())} servos reading "
-                f"{', '.join(loop.read_fields)} at {bus.baud} baud); make it longer, raise "
+                f"{loop.period_s:g} s leaves no headroom over one control cycle on the line "
+                f"({wire_s * 1000:.1f} ms: {len(robot.all_servo_ids())} servos reading "
+                f"{', '.join(loop.read_fields)} at {bus.baud} baud); the minimum is "
+                f"{math.ceil(minimum_s * 10000) / 10000:g} s (the wire time x (1 + "
+                f"loop.period_margin {loop.period_margin:g})); make it at least that, raise "
                 "bus.baud, or leave it null to compute it",
             )
 

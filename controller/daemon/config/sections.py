@@ -9,6 +9,7 @@ The sections of the robot's components live with them: ``robot`` and ``grip`` in
 from __future__ import annotations
 
 import difflib
+import grp
 from dataclasses import dataclass, field
 from typing import Final, Literal
 
@@ -325,7 +326,15 @@ class RefineConfig(Section):
 
 @dataclass(frozen=True)
 class SocketConfig(Section):
-    """The Unix socket of the JSON-lines API."""
+    """The Unix socket of the JSON-lines API.
+
+    Who may connect is the socket file's business (``mode``, and the group it is created with);
+    what a connection may send is its role's (``operator_group``, ``observer_group``; see
+    ``controller.daemon.server``): with both null, as before roles existed, whoever can connect
+    may send every command. The groups must exist on the machine the daemon starts on; that is
+    checked when the config is loaded, so a typo stops the daemon at start with one line, not
+    later with every command refused.
+    """
 
     path: str | None = field(
         default=None,
@@ -363,16 +372,66 @@ class SocketConfig(Section):
         default=10.0,
         metadata=spec("telemetry lines per second to watchers", low=0.0, low_open=True),
     )
+    operator_group: str | None = field(
+        default=None,
+        metadata=spec(
+            "group whose members (and root, and the daemon's own user) may send every command; "
+            "anyone else who can open the socket may send only estop, or what observer_group "
+            "allows; null: whoever can open the socket may send every command",
+            nonempty=True,
+            expected="the name of an existing group, such as wormd",
+        ),
+    )
+    observer_group: str | None = field(
+        default=None,
+        metadata=spec(
+            "group whose members may only look and stop: status, watch, gaits and estop "
+            "(needs operator_group); null: no observers",
+            nonempty=True,
+            expected="the name of an existing group, such as wormd-observe",
+        ),
+    )
 
     def _check(self) -> None:
-        if self.path is None:
+        if self.path is not None:
+            size = len(self.path.encode("utf-8", "surrogateescape"))
+            if size > MAX_SOCKET_PATH_BYTES:
+                raise KeyPathError(
+                    ("path",),
+                    f"a Unix socket path has at most {MAX_SOCKET_PATH_BYTES} bytes, "
+                    f"got {size}: {show(self.path)}",
+                )
+        self._check_groups()
+
+    def _check_groups(self) -> None:
+        """The role groups exist, and the observer group means something (without an operator
+        group everyone is an operator; a group cannot be both)."""
+        for key in ("operator_group", "observer_group"):
+            name = getattr(self, key)
+            if name is None:
+                continue
+            try:
+                grp.getgrnam(name)
+            except (KeyError, ValueError):  # ValueError: a NUL in the name
+                raise KeyPathError(
+                    (key,),
+                    f"there is no group {show(name)} on this machine; create it "
+                    f"(groupadd {name}) or fix the name, or set null",
+                ) from None
+        if self.observer_group is None:
             return
-        size = len(self.path.encode("utf-8", "surrogateescape"))
-        if size > MAX_SOCKET_PATH_BYTES:
+        if self.operator_group is None:
             raise KeyPathError(
-                ("path",),
-                f"a Unix socket path has at most {MAX_SOCKET_PATH_BYTES} bytes, "
-                f"got {size}: {show(self.path)}",
+                ("observer_group",),
+                f"{show(self.observer_group)} has no effect without socket.operator_group "
+                f"(without it every client may send every command); set operator_group too, "
+                f"or set observer_group null",
+            )
+        if self.observer_group == self.operator_group:
+            raise KeyPathError(
+                ("observer_group",),
+                f"{show(self.observer_group)} is the operator_group too; a group is either the "
+                f"operator or the observer group, not both",
             )
 
 

@@ -582,7 +582,7 @@ async def test_the_daemon_reports_the_loss_keeps_the_watchdog_and_exits_after_lo
     receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     receiver.bind(str(notify_path))
     receiver.setblocking(False)
-    notifier = Notifier(str(notify_path), watchdog_usec=200_000)  # a ping every 0.1 s
+    notifier = Notifier(str(notify_path), watchdog_usec=400_000)  # a ping every 0.1 s
     loop = asyncio.get_running_loop()
     received: list[tuple[float, str]] = []  # (loop time, message), as they arrive
 

@@ -299,7 +299,14 @@ ERRORS = [
     (
         "period shorter than the line can carry",
         "loop:\n  period_s: 0.02\n",
-        "config key loop.period_s: 0.02 s is shorter than one control cycle on the line",
+        "config key loop.period_s: 0.02 s leaves no headroom over one control cycle on the line",
+    ),
+    (
+        "period with no headroom over the line's time",
+        "loop:\n  period_s: 0.06\n",
+        "config key loop.period_s: 0.06 s leaves no headroom over one control cycle on the line "
+        "(59.7 ms: 24 servos reading present_position, present_current at 115200 baud); the "
+        "minimum is 0.0657 s",
     ),
     (
         "a retired key",

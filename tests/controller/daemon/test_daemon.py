@@ -301,7 +301,7 @@ async def test_sd_notify_ready_watchdog_and_no_watchdog_while_the_loop_stalls(
     receiver = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     receiver.bind(str(notify_path))
     receiver.setblocking(False)
-    notifier = Notifier(str(notify_path), watchdog_usec=200_000)  # ping every 0.1 s
+    notifier = Notifier(str(notify_path), watchdog_usec=400_000)  # ping every 0.1 s
     loop = asyncio.get_running_loop()
     stall = asyncio.Event()
     original = Runtime._cycle

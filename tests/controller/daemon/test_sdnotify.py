@@ -90,9 +90,9 @@ def test_watchdog_interval_is_half_the_timeout(path_socket):
     address, _ = path_socket
     notifier = notifier_for(address, WATCHDOG_USEC="5000000", WATCHDOG_PID=str(os.getpid()))
     assert notifier.watchdog_usec == 5_000_000
-    assert notifier.watchdog_interval_s == pytest.approx(2.5)
+    assert notifier.watchdog_interval_s == pytest.approx(1.25)
     # WATCHDOG_PID unset: the watchdog applies to whoever reads it.
-    assert notifier_for(address, WATCHDOG_USEC="3000000").watchdog_interval_s == pytest.approx(1.5)
+    assert notifier_for(address, WATCHDOG_USEC="3000000").watchdog_interval_s == pytest.approx(0.75)
     # No watchdog configured.
     assert notifier_for(address).watchdog_interval_s is None
 
@@ -193,7 +193,7 @@ def test_unset_environment(monkeypatch, path_socket):
     monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
     notifier = Notifier.from_environment(unset_environment=True)
     assert notifier.enabled
-    assert notifier.watchdog_interval_s == pytest.approx(2.5)
+    assert notifier.watchdog_interval_s == pytest.approx(1.25)
     assert "NOTIFY_SOCKET" not in os.environ
     assert "WATCHDOG_USEC" not in os.environ
     assert "WATCHDOG_PID" not in os.environ
