@@ -74,6 +74,9 @@ AnyArray = npt.NDArray[Any]
 MAX_FILE_BYTES = 64 * 1024 * 1024
 #: The largest a member of the archive may be once decompressed (checked before it is).
 MAX_MEMBER_BYTES = 256 * 1024 * 1024
+#: The most all members of an archive may decompress to, unless the reader asks for less (the
+#: daemon does: :func:`load`'s ``max_decompressed_bytes``).
+MAX_DECOMPRESSED_BYTES = 16 * MAX_FILE_BYTES
 #: Permission bits of a written file, before the umask: the daemon's group may read it.
 FILE_MODE = 0o640
 
@@ -248,10 +251,18 @@ def _write(path: Path, mdp: GaitMDP, meta: dict[str, Any], arrays: dict[str, Any
 # ----------------------------------------------------------------------------------- loading
 
 
-def load(path: str | os.PathLike[str], mdp: GaitMDP | None = None) -> StoredPolicy:
-    """Read a policy or gait file; if ``mdp`` is given, check that it was learned for it."""
+def load(
+    path: str | os.PathLike[str],
+    mdp: GaitMDP | None = None,
+    *,
+    max_decompressed_bytes: int = MAX_DECOMPRESSED_BYTES,
+) -> StoredPolicy:
+    """Read a policy or gait file; if ``mdp`` is given, check that it was learned for it.
+
+    ``max_decompressed_bytes``: refuse, before decompressing anything, an archive whose members
+    would take more than this in all (a small file can hold a huge array of zeros)."""
     file = Path(path)
-    meta, members = _read(file)
+    meta, members = _read(file, max_decompressed_bytes)
     stored = _parse(file, meta, members)
     if mdp is not None:
         stored.check_compatible(mdp, f"policy file {file}")
@@ -310,10 +321,10 @@ def _open_regular(file: Path) -> int:
     return fd
 
 
-def _check_members(file: Path, handle: Any) -> None:
+def _check_members(file: Path, handle: Any, max_total_bytes: int) -> None:
     """Refuse an archive whose members would decompress beyond :data:`MAX_MEMBER_BYTES`
-    each or :data:`MAX_FILE_BYTES` x 16 in all, from the sizes its directory states (zipfile
-    also stops reading a member at its stated size)."""
+    each or ``max_total_bytes`` in all, from the sizes its directory states (zipfile also stops
+    reading a member at its stated size)."""
     if not zipfile.is_zipfile(handle):  # not an archive: np.load says what it is
         handle.seek(0)
         return
@@ -328,19 +339,19 @@ def _check_members(file: Path, handle: Any) -> None:
                 f"more than a policy file holds ({MAX_MEMBER_BYTES}); not loaded"
             )
         total += info.file_size
-    if total > 16 * MAX_FILE_BYTES:
+    if total > max_total_bytes:
         raise PolicyFileError(
-            f"{file} would decompress to {total} bytes in all, more than a policy file holds; "
-            "not loaded"
+            f"{file} would decompress to {total} bytes in all, more than a policy file of this "
+            f"robot holds ({max_total_bytes}); not loaded"
         )
     handle.seek(0)
 
 
-def _read(file: Path) -> tuple[dict[str, Any], dict[str, AnyArray]]:
+def _read(file: Path, max_total_bytes: int) -> tuple[dict[str, Any], dict[str, AnyArray]]:
     fd = _open_regular(file)
     try:
         with os.fdopen(fd, "rb") as handle:
-            _check_members(file, handle)
+            _check_members(file, handle, max_total_bytes)
             archive = np.load(handle, allow_pickle=False)
             if not isinstance(archive, np.lib.npyio.NpzFile):
                 raise PolicyFileError(f"{file} holds a single .npy array, not a policy file")

@@ -35,7 +35,7 @@ from learning.learners import train
 from learning.mdp import GaitMDP
 from learning.policy import greedy_gait
 from learning.runs import TrainConfig, recommended_parallel_episodes
-from learning.store import load, save_result
+from learning.store import MAX_FILE_BYTES, load, save_result
 from learning.warm import WARM_SIGMA_INIT, follow_cycle, gait_policy, project_policy
 from wormcore.gaits import Gait
 from wormcore.params import PAPER_LEVELS_DEG, RobotParams
@@ -440,6 +440,17 @@ async def run_learn_job(
     return job
 
 
+def stored_file_budget_bytes(n_segments: int) -> int:
+    """The most a gait or policy file of this robot may decompress to, for the daemon to read
+    it: twice the Actor-Critic's factored tables over every segment (the largest file the daemon
+    writes: (2k + 1) float64 per state, 6^k states), and never under MAX_FILE_BYTES. A six-segment
+    robot's files hold about 5 MB; a file that would unpack to more than this is refused before
+    anything is decompressed."""
+    levels = len(PAPER_LEVELS_DEG)
+    tables = (2 * n_segments + 1) * levels**n_segments * 8
+    return max(MAX_FILE_BYTES, 2 * tables)
+
+
 def load_stored_gaits(
     state_dir: Path, params: RobotParams
 ) -> tuple[dict[str, Gait], set[str], list[dict[str, str]]]:
@@ -451,6 +462,7 @@ def load_stored_gaits(
     problems: list[dict[str, str]] = []
     if not state_dir.is_dir():
         return gaits, refined, problems
+    budget = stored_file_budget_bytes(params.n_segments)
     for stale in state_dir.glob(".*.npz.*.tmp"):  # a write killed before its rename
         try:
             stale.unlink(missing_ok=True)
@@ -461,7 +473,7 @@ def load_stored_gaits(
             log.warning("stale_temporary_removed", file=str(stale))
     for path in sorted(state_dir.glob("*.npz")):
         try:
-            stored = load(path)
+            stored = load(path, max_decompressed_bytes=budget)
             if tuple(stored.levels_deg) != PAPER_LEVELS_DEG or stored.rest_deg != REST_DEG:
                 raise ValueError(
                     f"learned on angle levels {list(stored.levels_deg)} deg (rest "

@@ -347,6 +347,17 @@ def test_oversized_files_and_members_are_refused_before_loading(saved, monkeypat
     assert loaded == []  # refused from the archive's directory, nothing decompressed
 
 
+def test_members_each_under_the_cap_but_too_many_in_all_are_refused(saved, monkeypatch):
+    with zipfile.ZipFile(saved) as archive:
+        total = sum(info.file_size for info in archive.infolist())
+    load(saved, max_decompressed_bytes=total)  # exactly at the budget: loads
+    loaded: list[object] = []
+    monkeypatch.setattr(np, "load", lambda *a, **k: loaded.append(a))
+    with pytest.raises(PolicyFileError, match=rf"would decompress to {total} bytes in all"):
+        load(saved, max_decompressed_bytes=total - 1)
+    assert loaded == []  # refused from the archive's directory, nothing decompressed
+
+
 def test_a_written_file_is_group_readable_and_no_more(tmp_path, three, result):
     old = os.umask(0o002)
     try:

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from controller.daemon import learn
 from controller.daemon.learn import load_stored_gaits
 from learning.mdp import GaitMDP
-from learning.store import save_gait
+from learning.store import MAX_FILE_BYTES, save_gait
 from wormcore.params import RobotParams
 
 PARAMS = RobotParams(n_segments=4)
@@ -71,3 +72,17 @@ def test_what_is_not_a_regular_file_is_refused(tmp_path, kind):
     gaits, _refined, problems = load_stored_gaits(state, PARAMS)
     assert gaits == {}
     assert "only regular files are read" in problems[0]["error"]
+
+
+def test_a_file_that_would_unpack_beyond_the_robots_budget_is_refused(tmp_path, monkeypatch):
+    # a six-segment robot's largest file (the Actor-Critic's tables over all six) is ~10 MB:
+    # the daemon reads up to MAX_FILE_BYTES unpacked, a bigger robot's budget grows with it
+    assert learn.stored_file_budget_bytes(6) == MAX_FILE_BYTES
+    assert learn.stored_file_budget_bytes(8) == 2 * 17 * 6**8 * 8
+    path = _save(tmp_path, "learned-012", (0.0, 20.0, 40.0, 60.0, 80.0, 100.0))
+    monkeypatch.setattr(learn, "stored_file_budget_bytes", lambda n_segments: 1000)
+    gaits, _refined, problems = load_stored_gaits(tmp_path, PARAMS)
+    assert gaits == {}
+    [problem] = problems
+    assert problem["file"] == str(path)
+    assert "bytes in all, more than a policy file of this robot holds (1000)" in problem["error"]
