@@ -447,8 +447,8 @@ def stored_file_budget_bytes(n_segments: int) -> int:
     robot's files hold about 5 MB; a file that would unpack to more than this is refused before
     anything is decompressed."""
     levels = len(PAPER_LEVELS_DEG)
-    tables = (2 * n_segments + 1) * levels**n_segments * 8
-    return max(MAX_FILE_BYTES, 2 * tables)
+    tables = (2 * n_segments + 1) * int(levels**n_segments) * 8
+    return int(max(MAX_FILE_BYTES, 2 * tables))
 
 
 def load_stored_gaits(

@@ -182,7 +182,13 @@ class Runtime:
                 f"(gaits: {', '.join(sorted(self.relearn.gaits))})"
             )
         self.schedule = ReadSchedule(
-            bus, servo_map, self.segments, self.health, config.loop, health_read_fields(config)
+            bus,
+            servo_map,
+            self.segments,
+            self.health,
+            config.loop,
+            health_read_fields(config),
+            period_s=self.period_s,
         )
         self.link = BusLink(bus, config.bus, config.health.dead_missed_cycles, self, notifier)
         self.faults = StepFaults(injector)
@@ -234,6 +240,7 @@ class Runtime:
         self.goal_angles: list[float] | None = None  # None: nothing commanded yet
         self._pending_failures: list[Failure] = []
         self._refusing_goals = False
+        self._late_s = 0.0  # how late the cycle under way started (s)
         self.failure_log: BoundedLog[dict[str, Any]] = BoundedLog()
         self.step_end_cycles: collections.deque[int] = collections.deque(maxlen=STATS_WINDOW)
         # the loop and its clock
@@ -436,6 +443,8 @@ class Runtime:
             cpu0 = time.thread_time()
             if lockstep:
                 self._virtual_s += period
+            # how late this cycle starts: misses in a cycle the host started late are the host's
+            self._late_s = 0.0 if lockstep else max(0.0, started - next_s)
             await self._period(self.now_s())
             ended = loop.time()
             stats = self.stats
@@ -496,7 +505,7 @@ class Runtime:
             goals = self._goals(self.goal_angles)
             if goals:
                 await self.bus.write_goals(goals)
-        if not await self.schedule.read(self.stats.cycles):
+        if not await self.schedule.read(self.stats.cycles, late_s=self._late_s):
             self.health.discard_cycle()  # a silent line: nobody's misses count
             self.link.line_silent()  # raises BusLostError once it has lasted
             return  # a cycle that says nothing of the servos: they hold their goals

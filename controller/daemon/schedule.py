@@ -9,19 +9,59 @@ without retries. Each reply updates its servo's reading, and each outcome
 (:class:`~controller.bus.exchange.ReadOutcome`) goes to health. A cycle in which more than one
 servo was asked and none answered is reported as silent and leaves the segments as they were
 (the bus link counts such cycles). It reads; it does not write goals or judge health.
+
+Host starvation is not a servo fault. A miss is observed as *host-late* (health counts it apart,
+not against the servo) when the host did not keep up while the servo was read: the cycle started
+``host_late_s`` or more after its deadline (``late_s``, from the loop), or the transaction took
+``host_late_s`` longer than its attempts' computed windows allow (the daemon was descheduled
+around its write, so the request may have gone out after its deadline had been computed). And
+before a miss latches "no reply" (:meth:`HealthMonitor.verdict_due`, which counts the miss as
+if it were no host's), the servo is asked once more with a long wait (at least
+``CONFIRM_WAIT_S``): a servo that answers was not dead, a host that was starved (or a simulator
+starved beside it) has caught up by then; only a servo that stays silent then is failed (the
+miss then counts, host-late or not: silence through the long wait does not depend on the
+host), in the same cycle as before, so a dead servo's detection takes no more cycles than
+without the confirmation (one cycle is longer by the wait, once per failure).
+Likewise a cycle in which no servo answered is confirmed by one long read before it is reported
+silent (the bus link counts such cycles toward a lost bus): if that servo answers, the whole line
+was late, and every miss of the cycle is host-late.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+import time
+from collections.abc import Callable, Sequence
 
-from controller.bus.bus import Bus, ReadOutcome, ReadPlan
+import structlog
+
+from controller.bus.bus import Bus, ReadOutcome, ReadPlan, Request, Transaction
 from controller.daemon.config import LoopConfig
+from controller.daemon.state import LOGGER
 from controller.robot.health import HealthMonitor
 from controller.robot.segments import Segment, ServoMap
 
+log = structlog.get_logger(LOGGER)
+
 #: A failed segment's servos: one of them is read every this many cycles.
 FAILED_PROBE_EVERY = 25
+#: A cycle that starts this fraction of the period after its deadline (or later) is host-late ...
+HOST_LATE_FRACTION = 0.25
+#: ... and never less than this (a short period; the loop's spin-wait is ~1.5 ms, a timer ~1 ms).
+HOST_LATE_MIN_S = 0.005
+#: The confirming read before a "no reply" verdict waits at least this long for an answer in all
+#: (as retries of one read: a whole number of reply windows, more than a normal read's).
+CONFIRM_WAIT_S = 0.030
+#: The bus's bound on retries (:class:`~controller.bus.bus.BusConfig`).
+_MAX_RETRIES = 10
+
+
+def host_late_threshold_s(period_s: float | None) -> float:
+    """How late a cycle's start must be for its misses to be the host's: a quarter of the
+    period, at least ``HOST_LATE_MIN_S`` (just the minimum without a period)."""
+    if period_s is None or not math.isfinite(period_s) or period_s <= 0:
+        return HOST_LATE_MIN_S
+    return max(HOST_LATE_FRACTION * period_s, HOST_LATE_MIN_S)
 
 
 class ReadSchedule:
@@ -35,9 +75,17 @@ class ReadSchedule:
         health: HealthMonitor,
         loop: LoopConfig,
         health_fields: Sequence[str],
+        *,
+        period_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        """``health_fields``: what a whole read covers (``config.health_read_fields``)."""
+        """``health_fields``: what a whole read covers (``config.health_read_fields``);
+        ``period_s``: the loop's period (``host_late_s`` is a quarter of it; without it,
+        ``loop.period_s`` if set, else ``HOST_LATE_MIN_S``); ``clock`` times each transaction
+        (seconds, monotonic)."""
         self._bus = bus
+        self._clock = clock
+        self.host_late_s = host_late_threshold_s(period_s if period_s else loop.period_s)
         self._servo_map = servo_map
         self._segments = segments
         self._health = health
@@ -46,6 +94,7 @@ class ReadSchedule:
         self.full_plan = ReadPlan(servo_map.all_ids, fields=tuple(health_fields))
         self._full_cursor = 0
         self._reading_of = {s.servo_id: s for seg in segments for s in seg.servos}
+        self._segment_of = {sid: k for k, group in enumerate(servo_map.ids) for sid in group}
 
     def _refresh(self) -> None:
         for segment in self._segments:
@@ -59,10 +108,40 @@ class ReadSchedule:
         self._refresh()
         return [sid for sid, values in result.readings.items() if values is None]
 
-    async def read(self, cycle: int) -> bool:
+    def _attempt_s(self, request: Request) -> float:
+        """The longest one attempt of ``request`` waits: its bytes, the return delay, the
+        reply's bytes and the adapter's margin (the bus's computed deadline)."""
+        config = self._bus.config
+        return config.wire_time_s(len(request.packet), request.reply_bytes) + (
+            config.timeout_margin_s
+        )
+
+    def overran_s(self, request: Request, result: Transaction, elapsed_s: float) -> float:
+        """How much longer than its attempts' windows a transaction took (the goal packet ahead
+        of it on the line allowed for): more than ``host_late_s`` is a descheduled host."""
+        goals_s = self._bus.config.wire_time_s(self.plan.goal_packet_bytes(), 0)
+        return elapsed_s - result.attempts * self._attempt_s(request) - goals_s
+
+    def confirm_retries(self, request: Request) -> int:
+        """Retries of the confirming read: enough attempts to wait ``CONFIRM_WAIT_S`` in all,
+        and at least one more than a normal read makes."""
+        attempts = math.ceil(CONFIRM_WAIT_S / self._attempt_s(request))
+        return min(max(attempts - 1, self._bus.config.retries + 1), _MAX_RETRIES)
+
+    async def read(self, cycle: int, *, late_s: float = 0.0) -> bool:
         """Cycle ``cycle``'s reads (the loop's count, from 0). False when the line said nothing
-        (more than one servo asked, none answered): the segments are then left as they were."""
+        (more than one servo asked, none answered): the segments are then left as they were.
+
+        ``late_s``: how long after its deadline the cycle started (the loop's jitter); from
+        ``host_late_s`` on, the cycle's misses are host-late (not counted against the servos).
+        """
         ids = self._servo_map.all_ids
+        late_cycle = late_s >= self.host_late_s
+        clock = self._clock
+        doomed: set[int] = set()  # segments a failed confirming read fails this cycle
+        confirmed: set[int] = set()  # the servos whose misses a failed confirming read made count
+        late_misses: list[int] = []  # the servos whose misses were the host's
+        worst_overran_s = -math.inf
         whole = -1  # the servo read whole this cycle (temperature, voltage), in place of its read
         every = self._full_read_every
         if every > 0 and cycle % every == 0:
@@ -74,6 +153,8 @@ class ReadSchedule:
         if failed_ids and cycle % FAILED_PROBE_EVERY == 0:
             probe = failed_ids[(cycle // FAILED_PROBE_EVERY) % len(failed_ids)]
         asked = answered = 0
+        observed: list[tuple[int, ReadOutcome, int, bool]] = []  # to health at the end
+        requests: dict[int, Request] = {}
         for sid in ids:
             if sid != probe and sid in failed_ids:
                 continue
@@ -82,20 +163,106 @@ class ReadSchedule:
             # no retries for a servo that did not answer last time either: a dead servo's
             # timeouts would otherwise stretch each cycle before the verdict by ~20 ms a servo
             quick = sid == probe or self._reading_of[sid].missed > 0
-            result = await self._bus.transact(plan.request(sid), 0 if quick else None)
-            reply = result.reply
-            if reply is not None:
+            request = requests[sid] = plan.request(sid)
+            started_s = clock()
+            result = await self._bus.transact(request, 0 if quick else None)
+            host_late = False
+            if result.reply is None and result.outcome.silent:
+                overran = self.overran_s(request, result, clock() - started_s)
+                host_late = late_cycle or overran > self.host_late_s
+                if host_late:
+                    worst_overran_s = max(worst_overran_s, overran)
+                k = self._segment_of[sid]
+                if k not in doomed and health.verdict_due(sid):
+                    result = await self._confirm(sid, request, result, cycle)
+                    if result.reply is None and result.outcome.silent:
+                        doomed.add(k)  # its verdict is certain: its other servos need no wait
+                        confirmed.add(sid)
+                        host_late = False  # silent through the long wait: the servo's
+            if self._take(sid, result):
                 answered += 1
-                values = result.values if result.values is not None else reply.fields()
-                self._reading_of[sid].update(values, int(reply.status))
-                health.observe_read(sid, ReadOutcome.OK, int(reply.status))
+                observed.append((sid, ReadOutcome.OK, int(result.status), False))
             else:
-                self._reading_of[sid].update(None)
-                health.observe_read(sid, result.outcome)
+                observed.append((sid, result.outcome, 0, host_late))
+                if host_late:
+                    late_misses.append(sid)
+        if asked > 1 and answered == 0:  # before the line is called silent: a long read
+            alive = await self._confirm_silence(cycle, requests, doomed)
+            if alive is not None:  # it answered: the whole line was late, every miss the host's
+                answered = 1
+                observed = [
+                    (i, o, f, o.silent and i not in confirmed)
+                    for i, o, f, _ in observed
+                    if i != alive
+                ]
+                late_misses = [i for i, _, _, late in observed if late]
+                observed.append((alive, ReadOutcome.OK, int(self._reading_of[alive].flags), False))
+        for sid, outcome, flags, host_late in observed:
+            health.observe_read(sid, outcome, flags, host_late=host_late)
+        if late_misses:  # one line a cycle, however many servos (a starved host is slow enough)
+            log.info(
+                "read_misses_host_late",
+                cycle=cycle,
+                servos=late_misses,
+                late_ms=round(1000 * late_s, 1),
+                overran_ms=None
+                if not math.isfinite(worst_overran_s)
+                else round(1000 * worst_overran_s, 1),
+            )
         if asked > 1 and answered == 0:
             return False
         self._refresh()
         return True
+
+    def _take(self, sid: int, result: Transaction) -> bool:
+        """The reading of ``sid`` from ``result``; True if it answered."""
+        reply = result.reply
+        if reply is None:
+            self._reading_of[sid].update(None)
+            return False
+        values = result.values if result.values is not None else reply.fields()
+        self._reading_of[sid].update(values, int(reply.status))
+        return True
+
+    async def _confirm_silence(
+        self, cycle: int, requests: dict[int, Request], doomed: set[int]
+    ) -> int | None:
+        """A cycle in which nobody answered: one long read of the first servo asked whose
+        segment is not failing this cycle; the servo if it answered (its reading taken)."""
+        sid = next((i for i in requests if self._segment_of[i] not in doomed), None)
+        if sid is None:
+            return None
+        request = requests[sid]
+        result = await self._bus.transact(request, self.confirm_retries(request))
+        if not self._take(sid, result):
+            return None
+        log.info("read_silence_disproved", cycle=cycle, servo=sid, attempts=result.attempts)
+        return sid
+
+    async def _confirm(
+        self, sid: int, request: Request, missed: Transaction, cycle: int
+    ) -> Transaction:
+        """The long read before a "no reply" verdict: its result if anything came back (an
+        answer disproves the misses), else the miss it confirms."""
+        retries = self.confirm_retries(request)
+        started_s = self._clock()
+        result = await self._bus.transact(request, retries)
+        waited_ms = round(1000 * (self._clock() - started_s), 1)
+        if result.reply is not None:
+            self._health.observe_disproved(sid)
+            log.info(
+                "read_miss_disproved",
+                servo=sid,
+                cycle=cycle,
+                missed_reads=self._reading_of[sid].missed + 1,
+                attempts=result.attempts,
+                waited_ms=waited_ms,
+            )
+            return result
+        if not result.outcome.silent:
+            return result  # something came back, if corrupted: not a miss (the line's fault)
+        log.info("read_miss_confirmed", servo=sid, cycle=cycle, attempts=result.attempts)
+        return missed
 
     async def a_servo_answers(self, order: Sequence[int]) -> bool:
         """One servo of each segment in ``order``, asked once until one answers: a port that

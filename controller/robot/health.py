@@ -7,6 +7,17 @@ Evidence per servo, every cycle:
   (line noise must not fail a segment). ``dead_missed_cycles`` misses in a row: failed, "no
   reply". More than ``intermittent_fail_fraction`` of the last ``window_cycles`` reads missed:
   failed, "drops replies"; any miss in the window: suspect.
+* **The host's starvation is not the servo's fault.** A miss the read schedule observes as
+  *host-late* (its cycle started late, or its transaction overran its own deadline: the host was
+  descheduled) counts toward neither the misses in a row nor the window; it is counted apart
+  (:meth:`HealthMonitor.uncounted`). A servo silent (misses and host-late misses together) for
+  ``HOST_LATE_SILENT_FACTOR`` x ``dead_missed_cycles`` cycles in a row is failed all the same,
+  so that a dead servo is still found on a host that is late every cycle. Before a miss
+  (host-late or not) latches "no reply", the schedule confirms it with one long read
+  (:meth:`HealthMonitor.verdict_due` says when): an answer disproves the misses
+  (:meth:`HealthMonitor.observe_disproved`; the answer is the cycle's read, which ends the run
+  of misses); silence through that long wait is evidence that holds on a late host too, so the
+  miss it confirms is observed as counted.
 * **Status flags.** TEMPERATURE_ERROR (the servo switched its torque off): failed at once,
   "overheated"; TEMPERATURE_ALARM or BAD_PACKET: suspect.
 * **Position against its siblings.** The four servos of a segment imply one angle. A servo whose
@@ -53,6 +64,10 @@ from wormcore.settings import Section, spec
 #: judged against what the press explains (the servos' setpoints slew; the current follows).
 SETTLED_CYCLES = 2
 SUSPECT_FLAGS = ReplyFlag.TEMPERATURE_ALARM | ReplyFlag.BAD_PACKET
+#: A servo silent this many times ``dead_missed_cycles`` cycles in a row fails even when some or
+#: all of those misses were host-late: a host late every cycle must not hide a dead servo (it is
+#: then found 3x later, not never).
+HOST_LATE_SILENT_FACTOR = 3
 
 
 @dataclass(frozen=True)
@@ -136,7 +151,8 @@ class Failure:
 
 @dataclass
 class _ServoEvidence:
-    missed_in_row: int = 0
+    missed_in_row: int = 0  # misses in a row (host-late ones neither count nor break the run)
+    silent_in_row: int = 0  # reads in a row without a reply, host-late ones included
     window: collections.deque[bool] = field(default_factory=lambda: collections.deque(maxlen=50))
     off_siblings: int = 0
     flags: int = 0
@@ -185,8 +201,16 @@ class HealthMonitor:
             for sid in servo_map.all_ids
         }
         self._segment = [_SegmentEvidence() for _ in servo_map.ids]
+        self._segment_of = {sid: k for k, ids in enumerate(servo_map.ids) for sid in ids}
         self.failures: dict[int, Failure] = {}
-        self._reads: list[tuple[int, ReadOutcome, int]] = []  # this cycle's, judged in end_cycle
+        # this cycle's reads (servo, outcome, flags, host-late), judged in end_cycle
+        self._reads: list[tuple[int, ReadOutcome, int, bool]] = []
+        self._disproved: list[int] = []  # this cycle's servos whose misses a long read disproved
+        #: Misses not counted against a servo because the host was late (since the start).
+        self.host_late_misses = 0
+        #: Runs of misses a confirming read disproved (the servo answered it), since the start.
+        self.misses_disproved = 0
+        self._uncounted_by_servo: dict[int, list[int]] = {}  # servo -> [host-late, disproved]
         self.cycle = 0
         self.step = 0
         self.now_s = 0.0
@@ -217,23 +241,62 @@ class HealthMonitor:
 
     # ------------------------------------------------------------------------- evidence
 
-    def observe_read(self, servo_id: int, outcome: ReadOutcome, flags: int = 0) -> None:
+    def observe_read(
+        self, servo_id: int, outcome: ReadOutcome, flags: int = 0, *, host_late: bool = False
+    ) -> None:
         """One read of one servo this cycle, as the bus's transaction ended: OK, a miss (TIMEOUT:
         nothing came back), or any other failure, which is the line's corruption, not the
         servo's (a reply cut short, a bad checksum, a wrong or implausible packet, a NACK).
 
+        ``host_late``: the host did not keep up while it was read (its cycle started late, or the
+        transaction overran its deadline); a miss then is no evidence against the servo: it is
+        counted apart, toward neither the misses in a row nor the window.
+
         It counts when :meth:`end_cycle` judges the cycle (unless :meth:`discard_cycle` first).
         """
-        self._reads.append((servo_id, outcome, flags))
+        self._reads.append((servo_id, outcome, flags, host_late))
+
+    def verdict_due(self, servo_id: int) -> bool:
+        """Would a counted miss of ``servo_id`` this cycle fail it, "no reply"?
+
+        The read schedule asks before it observes a miss (host-late or not), and confirms one
+        that would with a long read. From the cycles judged so far (each servo is read once a
+        cycle); False when its segment has failed already.
+        """
+        if self._segment_of[servo_id] in self.failures:
+            return False
+        ev = self._servo[servo_id]
+        dead = self.settings.dead_missed_cycles
+        return (
+            ev.missed_in_row + 1 >= dead or ev.silent_in_row + 1 >= HOST_LATE_SILENT_FACTOR * dead
+        )
+
+    def observe_disproved(self, servo_id: int) -> None:
+        """A long read of ``servo_id`` answered where a miss would have failed it: its misses
+        were not its fault. Counted apart when the cycle is judged, like a read; the answer,
+        observed as the cycle's read, is what ends the run of misses."""
+        self._disproved.append(servo_id)
+
+    def uncounted(self) -> dict[str, object]:
+        """What was not counted against the servos, since the start: misses while the host was
+        late (``host_late_misses``), runs of misses a confirming read disproved
+        (``misses_disproved``), and both per servo (``servos``: id -> [host-late, disproved])."""
+        return {
+            "host_late_misses": self.host_late_misses,
+            "misses_disproved": self.misses_disproved,
+            "servos": {sid: list(v) for sid, v in sorted(self._uncounted_by_servo.items())},
+        }
 
     def discard_cycle(self) -> None:
         """Forget the reads of a cycle that will not be judged (the bus was lost part way)."""
         self._reads.clear()
+        self._disproved.clear()
 
     def bus_restored(self) -> None:
         """The bus is back after a loss: forget this cycle's reads and the press evidence of the
         step the loss interrupted (the robot starts a fresh step when it walks on)."""
         self._reads.clear()
+        self._disproved.clear()
         for ev in self._servo.values():
             ev.load_ma.clear()
         for seg_ev in self._segment:
@@ -241,10 +304,15 @@ class HealthMonitor:
             seg_ev.settled_load_ma.clear()
             seg_ev.settled = 0
 
-    def _apply_read(self, servo_id: int, outcome: ReadOutcome, flags: int) -> None:
+    def _apply_read(self, servo_id: int, outcome: ReadOutcome, flags: int, host_late: bool) -> None:
         evidence = self._servo[servo_id]
         missed = outcome.silent
         if not missed and not outcome.ok:  # corrupt: the line's fault, not the servo's
+            return
+        evidence.silent_in_row = evidence.silent_in_row + 1 if missed else 0
+        if missed and host_late:  # the host's, not the servo's: counted apart
+            self.host_late_misses += 1
+            self._uncounted_by_servo.setdefault(servo_id, [0, 0])[0] += 1
             return
         evidence.window.append(missed)
         evidence.missed_in_row = evidence.missed_in_row + 1 if missed else 0
@@ -260,8 +328,12 @@ class HealthMonitor:
     ) -> list[Failure]:
         """Judge after a cycle's reads; returns the failures found this cycle."""
         reads, self._reads = self._reads, []
-        for servo_id, outcome, flags in reads:
-            self._apply_read(servo_id, outcome, flags)
+        for servo_id, outcome, flags, host_late in reads:
+            self._apply_read(servo_id, outcome, flags, host_late)
+        disproved, self._disproved = self._disproved, []
+        for servo_id in disproved:
+            self.misses_disproved += 1
+            self._uncounted_by_servo.setdefault(servo_id, [0, 0])[1] += 1
         self.cycle += 1
         self.now_s = now_s
         s = self.settings
@@ -273,13 +345,18 @@ class HealthMonitor:
             for servo in segment.servos:
                 ev = self._servo[servo.servo_id]
                 misses = sum(ev.window)
-                if ev.missed_in_row >= s.dead_missed_cycles:
+                if (
+                    ev.missed_in_row >= s.dead_missed_cycles
+                    or ev.silent_in_row >= HOST_LATE_SILENT_FACTOR * s.dead_missed_cycles
+                ):
+                    late = ev.silent_in_row - ev.missed_in_row
                     found.append(
                         self._fail(
                             k,
                             (servo.servo_id,),
                             "no_reply",
-                            f"servo {servo.servo_id}: no reply for {ev.missed_in_row} cycles",
+                            f"servo {servo.servo_id}: no reply for {ev.silent_in_row} cycles"
+                            + (f" ({late} of them with the host late)" if late else ""),
                         )
                     )
                     break
