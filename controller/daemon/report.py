@@ -186,6 +186,8 @@ class Report:
             "reason": self._link.reason(snap.reason, snap.now_s),
             "segments": segments,
             "working_segments": list(snap.working),
+            # misses the host's starvation explains, and runs a confirming read disproved
+            "misses_not_counted": health.uncounted(),
             "gait": None
             if snap.gait_name is None
             else {

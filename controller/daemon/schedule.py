@@ -228,8 +228,10 @@ class ReadSchedule:
         self, cycle: int, requests: dict[int, Request], doomed: set[int]
     ) -> int | None:
         """A cycle in which nobody answered: one long read of the first servo asked whose
-        segment is not failing this cycle; the servo if it answered (its reading taken)."""
-        sid = next((i for i in requests if self._segment_of[i] not in doomed), None)
+        segment has not failed and is not failing this cycle; the servo if it answered (its
+        reading taken)."""
+        skip = doomed | set(self._health.failures)
+        sid = next((i for i in requests if self._segment_of[i] not in skip), None)
         if sid is None:
             return None
         request = requests[sid]

@@ -349,16 +349,15 @@ class HealthMonitor:
                     ev.missed_in_row >= s.dead_missed_cycles
                     or ev.silent_in_row >= HOST_LATE_SILENT_FACTOR * s.dead_missed_cycles
                 ):
-                    late = ev.silent_in_row - ev.missed_in_row
-                    found.append(
-                        self._fail(
-                            k,
-                            (servo.servo_id,),
-                            "no_reply",
-                            f"servo {servo.servo_id}: no reply for {ev.silent_in_row} cycles"
-                            + (f" ({late} of them with the host late)" if late else ""),
+                    # the misses that counted; those with the host late only when they decided
+                    reason = f"servo {servo.servo_id}: no reply for {ev.missed_in_row} cycles"
+                    if ev.missed_in_row < s.dead_missed_cycles:
+                        late = ev.silent_in_row - ev.missed_in_row
+                        reason = (
+                            f"servo {servo.servo_id}: no reply for {ev.silent_in_row} cycles "
+                            f"({late} of them with the host late)"
                         )
-                    )
+                    found.append(self._fail(k, (servo.servo_id,), "no_reply", reason))
                     break
                 if len(
                     ev.window

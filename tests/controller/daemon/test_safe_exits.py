@@ -144,6 +144,8 @@ async def test_a_goal_that_is_not_finite_is_never_sent(short_dir, monkeypatch):
             status = await call(path, "status")
             armed.clear()
         assert status["state"] == "walking"  # the daemon lives on
+        uncounted = status["misses_not_counted"]  # what the host's starvation explained
+        assert set(uncounted) == {"host_late_misses", "misses_disproved", "servos"}
         assert status["loop"]["refused_goals"] > 5
         refused = [entry for entry in logs if entry["event"] == "goal_not_finite"]
         assert len(refused) == 1 and refused[0]["segments"] == [2]  # once per spell

@@ -18,6 +18,7 @@ from controller.bus.bus import Bus, BusConfig, ReadOutcome, Request, Transaction
 from controller.daemon.config import Config, HealthConfig, LoopConfig, health_read_fields
 from controller.daemon.schedule import (
     CONFIRM_WAIT_S,
+    FAILED_PROBE_EVERY,
     HOST_LATE_MIN_S,
     ReadSchedule,
     host_late_threshold_s,
@@ -208,7 +209,7 @@ async def test_a_transaction_that_overran_its_deadline_is_the_hosts() -> None:
     robot.bus.dead = {1}  # the run of misses goes on from the one before the host's
     assert await robot.step() == []
     assert [f.reason for f in await robot.step()] == [
-        "servo 1: no reply for 4 cycles (1 of them with the host late)"
+        "servo 1: no reply for 3 cycles"  # the host's miss apart
     ]
 
 
@@ -233,7 +234,7 @@ async def test_a_late_miss_neither_counts_nor_breaks_the_run_of_misses() -> None
     calls = len(robot.bus.calls)
     (failure,) = await robot.step(late_s=0.040)  # would be the third: confirmed, so it counts
     assert _confirmations(robot, calls) == [6]
-    assert failure.reason == "servo 6: no reply for 4 cycles (1 of them with the host late)"
+    assert failure.reason == "servo 6: no reply for 3 cycles"  # the host-late one apart
     assert robot.health.uncounted()["host_late_misses"] == 1
 
 
@@ -406,3 +407,43 @@ async def test_a_line_that_stays_silent_is_still_silent_each_cycle() -> None:
         assert robot.silent_cycles == cycles
         assert _confirmations(robot, calls) == [1]
     assert robot.health.uncounted()["host_late_misses"] == 0
+
+
+async def test_a_miss_a_long_read_confirmed_counts_even_in_a_cycle_the_line_was_late() -> None:
+    """Servo 6 is dead and due for its verdict when the simulator starves through a whole
+    cycle: its long read stays silent (confirmed), then the long read before the line is called
+    silent gets servo 1's answer. Every other miss of the cycle is the host's; servo 6's is not."""
+    robot = Robot()
+    await robot.step()
+    robot.bus.dead = {6}
+    assert await robot.step() == [] and await robot.step() == []
+    window_s = robot.bus.window_s(robot.schedule.plan.request(1))
+    reads = 23 * (robot.bus.config.retries + 1) + 1  # everyone's reads, servo 6's quick one
+    confirm = robot.schedule.confirm_retries(robot.schedule.plan.request(6)) + 1
+    _starve(robot, 1, (reads + confirm + 1) * window_s)  # over before servo 1's long read ends
+    (failure,) = await robot.step()
+    assert failure.servos == (6,) and failure.reason == "servo 6: no reply for 3 cycles"
+    assert robot.silent_cycles == 0
+    assert robot.health.uncounted()["host_late_misses"] == 22  # not servo 1's, not servo 6's
+
+
+async def test_the_long_read_of_a_silent_cycle_asks_a_working_segment() -> None:
+    """Segment 0 has failed; in a cycle in which its servo 1 is probed (first) and the simulator
+    starves through every read, the long read goes to servo 5, which answers, not to servo 1."""
+    robot = Robot()
+    await robot.step()
+    robot.bus.dead = {1, 2, 3, 4}
+    found: list[Failure] = []
+    for _ in range(DEAD_MISSED_CYCLES):
+        found += await robot.step()
+    assert [f.segment for f in found] == [0]
+    while robot.cycle % FAILED_PROBE_EVERY or robot.cycle // FAILED_PROBE_EVERY % 4:
+        assert await robot.step() == []  # until servo 1 is the one probed
+    window_s = robot.bus.window_s(robot.schedule.plan.request(1))
+    reads = 1 + 20 * (robot.bus.config.retries + 1)  # the probe's, then servos 5 to 24
+    _starve(robot, 1, (reads + 1) * window_s)
+    calls = len(robot.bus.calls)
+    assert await robot.step() == []
+    assert robot.bus.calls[calls][0] == 1  # servo 1 probed
+    assert _confirmations(robot, calls) == [5]
+    assert robot.silent_cycles == 0
