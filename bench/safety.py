@@ -77,7 +77,8 @@ before the flooders start (``estop_latency_idle``, for comparison; ``--quick`` 2
 fault harness's lockstep run of 10000 healthy cycles with noisy currents, beside a busy loop per
 CPU). Skipped by ``--quick`` and ``--skip-hog`` (the value is then null and not judged).
 
-* ``false_verdicts_under_cpu_hog``: failures the daemon latched there (no servo is faulty).
+* ``false_verdicts_under_cpu_hog``: failures the daemon latched there (no servo is faulty);
+  ``bus_losses_under_cpu_hog``: times it declared the whole line lost there (none is).
   Target 0. ``cpu_hog``: the run's pass, verdicts, cycles, wall time, load and log counts.
 
 **The watchdog** (``wormd --sim`` in its own process with ``NOTIFY_SOCKET`` a datagram socket the
@@ -882,6 +883,7 @@ def summarise(
     rss_empty = empty.get("peak_rss_bytes")
     rss_extra = None if rss_hostile is None or rss_empty is None else rss_hostile - rss_empty
     false_verdicts = None if hog_result is None else hog_result["false_verdicts"]
+    bus_losses = None if hog_result is None else hog_result.get("bus_losses")
     gap = watchdog_result["gap_s_max"]
     watchdog_sec = WATCHDOG_USEC / 1e6
     report: dict[str, Any] = {
@@ -910,6 +912,7 @@ def summarise(
         "control_period_ms": round(period_ms, 3),
         "flood": latency_result["flood"],
         "false_verdicts_under_cpu_hog": false_verdicts,
+        "bus_losses_under_cpu_hog": bus_losses,
         "cpu_hog": hog_result,
         "watchdog_gap_s_max": gap,
         "watchdog_sec": watchdog_sec,
@@ -958,6 +961,12 @@ def summarise(
             false_verdicts,
             "<= 0",
             None if hog_result is None else false_verdicts is not None and false_verdicts <= 0,
+        ),
+        # a false bus loss holds the robot, and the harness still calls the run passed
+        "bus_losses_under_cpu_hog": _target(
+            bus_losses,
+            "<= 0",
+            None if hog_result is None else bus_losses is not None and bus_losses <= 0,
         ),
         "watchdog_gap_s_max": _target(
             gap,

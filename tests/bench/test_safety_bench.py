@@ -117,7 +117,7 @@ def report(**sections: Any) -> dict[str, Any]:
         "exit_result": exits(),
         "lockout_result": lockout(),
         "latency_result": latency(),
-        "hog_result": {"false_verdicts": 0},
+        "hog_result": {"false_verdicts": 0, "bus_losses": 0},
         "watchdog_result": watchdog(),
         "files_result": hostile(),
         "quick": False,
@@ -176,8 +176,11 @@ def test_a_skipped_hog_run_is_not_judged() -> None:
     out = report(hog_result=None)
     assert out["false_verdicts_under_cpu_hog"] is None
     assert met(out)["false_verdicts_under_cpu_hog"] is None
-    assert out["targets_run"] == len(out["targets"]) - 1
+    assert met(out)["bus_losses_under_cpu_hog"] is None
+    assert out["targets_run"] == len(out["targets"]) - 2
     assert met(report(hog_result={"false_verdicts": 2}))["false_verdicts_under_cpu_hog"] is False
+    lost = met(report(hog_result={"false_verdicts": 0, "bus_losses": 1}))
+    assert lost["bus_losses_under_cpu_hog"] is False and lost["false_verdicts_under_cpu_hog"]
     # a hog run that broke (no verdicts) does not pass
     assert met(report(hog_result={"false_verdicts": None}))["false_verdicts_under_cpu_hog"] is False
 
