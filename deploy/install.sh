@@ -200,9 +200,11 @@ if [[ $make_venv == 1 ]]; then
         fi
         say "note: the staged venv uses $python's interpreter: the target needs the same one"
     fi
-    if [[ $dry_run == 0 && ! -x $root$VENV/bin/wormd ]]; then
-        die "$VENV/bin/wormd was not installed: the project must declare a wormd console script"
-    fi
+    for script in wormd wormd-safe-stop; do  # the unit's ExecStart and ExecStopPost
+        if [[ $dry_run == 0 && ! -x $root$VENV/bin/$script ]]; then
+            die "$VENV/bin/$script was not installed: the project must declare a $script console script"
+        fi
+    done
 else
     say "skipping the venv (--no-venv): $UNIT_NAME runs $VENV/bin/wormd, which must exist"
 fi

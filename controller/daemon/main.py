@@ -38,6 +38,7 @@ up with exit 1, for systemd to restart it.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import os
 import signal
@@ -157,6 +158,8 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             raise  # lost for bus.lost_exit_s: nothing can be sent (the servos hold their goals)
         except Exception as exc:  # a bug, or a fault no one foresaw: stop the robot, then exit
             stopped = await runtime.emergency_stop(f"{type(exc).__name__}: {exc}")
+            with contextlib.suppress(Exception):  # and the learning worker, if one runs
+                await asyncio.wait_for(runtime.relearn.shutdown(), 5.0)
             if isinstance(exc, WormdError):
                 raise  # one line on stderr, from main()
             log.exception("control_loop_failed", torque_off=stopped)

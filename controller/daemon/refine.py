@@ -130,7 +130,9 @@ class Refiner:
         self.updates = 0
         self.excursions = 0
         self.trials = 0
-        self.switches: list[dict[str, Any]] = []
+        # the newest switches (the last one is saved with the tables), and how many there were
+        self.switches: collections.deque[dict[str, Any]] = collections.deque(maxlen=20)
+        self.switch_count = 0
         self.last_trial: dict[str, Any] | None = None
         self.config: Any = None  # the learner's TrainConfig, kept for saving the tables
 
@@ -299,6 +301,7 @@ class Refiner:
             "steps_measured": self.steps_measured,
         }
         self.switches.append(record)
+        self.switch_count += 1
         return record
 
     # ---------------------------------------------------------------------------- reports
@@ -327,7 +330,7 @@ class Refiner:
             "updates": self.updates,
             "excursions": self.excursions,
             "trials": self.trials,
-            "switches": len(self.switches),
+            "switches": self.switch_count,
             "walking_mm_per_s": None if speed is None else round(speed, 1),
             "last_trial": self.last_trial,
         }

@@ -227,8 +227,11 @@ case "$1 $2" in
     printf 'VIRTUAL_ENV="%s"\\n' "$3" > "$3/bin/activate"; exit 0 ;;
 "-m pip") bin=$(cd "$(dirname "$0")" && pwd); printf '%s\\n' "$*" > "$bin/../pip-args"
     [ -n "$NO_WORMD_SCRIPT" ] && exit 0
-    printf '#!%s/python\\nimport controller\\n' "$bin" > "$bin/wormd"
-    chmod +x "$bin/wormd"; exit 0 ;;
+    for script in wormd wormd-safe-stop; do
+        [ "$script" = wormd-safe-stop ] && [ -n "$NO_SAFE_STOP_SCRIPT" ] && continue
+        printf '#!%s/python\\nimport controller\\n' "$bin" > "$bin/$script"
+        chmod +x "$bin/$script"
+    done; exit 0 ;;
 esac
 exit 3
 """
@@ -257,6 +260,15 @@ def test_a_project_without_the_wormd_script_fails_clearly(source, root, fake_pyt
     assert done.stderr.splitlines() == [
         "install.sh: /opt/wormd/venv/bin/wormd was not installed: "
         "the project must declare a wormd console script"
+    ]
+
+
+def test_a_project_without_the_safe_stop_script_fails_clearly(source, root, fake_python):
+    done = run("--root", root, source, env={**fake_python, "NO_SAFE_STOP_SCRIPT": "1"})
+    assert done.returncode == 1
+    assert done.stderr.splitlines() == [
+        "install.sh: /opt/wormd/venv/bin/wormd-safe-stop was not installed: "
+        "the project must declare a wormd-safe-stop console script"
     ]
 
 
