@@ -20,6 +20,7 @@ import pytest
 import structlog
 
 from controller.daemon import main as daemon
+from controller.daemon.report import OVERRUN_MIN_CYCLES
 from controller.daemon.runtime import HOLD_PRESS_DEG, Runtime
 from controller.daemon.sdnotify import Notifier
 from controller.robot.segments import ServoMap
@@ -176,10 +177,12 @@ async def test_the_watchdog_follows_progress_not_overruns(short_dir, monkeypatch
     loop = asyncio.get_running_loop()
     original = Runtime._cycle
     stall = asyncio.Event()
+    stalled = asyncio.Event()
 
     async def slow_cycle(self, now_s):
         await asyncio.sleep(1.6 * self.period_s)  # each cycle ends after the next deadline
         if stall.is_set():
+            stalled.set()
             await asyncio.sleep(1.5)
             stall.clear()
         await original(self, now_s)
@@ -199,10 +202,16 @@ async def test_the_watchdog_follows_progress_not_overruns(short_dir, monkeypatch
     config = make_config(short_dir, "exit-watchdog", loop={"summary_interval_s": 0.5})
     try:
         async with running(config, robot_on(), notifier) as (path, _task):
-            got = await messages(4.0)  # past OVERRUN_MIN_CYCLES cycles of ~60 ms
+            got = await messages(2.0)
             pings = sum(m == "WATCHDOG=1" for m in got)
-            assert pings >= 25, got  # ~ every 0.1 s although every cycle overran
-            status = await call(path, "status")
+            # ~ every 0.1 s although every cycle overran (the old rule, no ping after three
+            # overruns in a row, sent none at all)
+            assert pings >= 8, got
+            for _ in range(40):  # until the window holds OVERRUN_MIN_CYCLES cycles of ~60 ms
+                status = await call(path, "status")
+                if status["loop"]["cycles"] > OVERRUN_MIN_CYCLES:
+                    break
+                got += await messages(0.25)
             assert status["loop"]["overrun_fraction"] > 0.9
             assert "overrunning" in status["loop"]["overrunning"]
             assert "set loop.period_s >=" in status["loop"]["overrunning"]
@@ -210,7 +219,8 @@ async def test_the_watchdog_follows_progress_not_overruns(short_dir, monkeypatch
             statuses = [m for m in got if m.startswith("STATUS=")]
             assert any("overrunning" in m for m in statuses), statuses
             stall.set()
-            await asyncio.sleep(0.3)
+            await asyncio.wait_for(stalled.wait(), 5.0)  # the stalled cycle has begun
+            await messages(0.05)  # what the cycles before it sent
             during = await messages(1.0)
             assert "WATCHDOG=1" not in during  # a cycle 1.5 s late: the loop is not progressing
     finally:
