@@ -341,22 +341,18 @@ class Runtime:
         log.info("shutdown", mode=on_shutdown, state=self.state.value, done=done)
 
     def _stand_still(self) -> None:
-        """Goals for a robot left alone: every working segment where it stands, the gripping
-        ones with the light hold's press. Walking stops."""
+        """Goals for a robot left alone (the learning run is stopped already): the light hold
+        for the gripping segments, every other working segment where it stands. Walking stops."""
         if self.state in (State.WALKING, State.RELEARNING):
             self.state = State.HOLDING
-        self.relearn.cancel_learning()
         self._relaxing = False
         self.executor.done = True
+        self._light_hold()
         if self.goal_angles is None:
             return
         for k in self.working:
             segment = self.segments[k]
-            if math.isnan(segment.angle_deg):
-                continue
-            if segment.gripping:
-                self.goal_angles[k] = min(self.goal_angles[k], segment.angle_deg + HOLD_PRESS_DEG)
-            else:
+            if not segment.gripping and not math.isnan(segment.angle_deg):
                 self.goal_angles[k] = segment.angle_deg
 
     async def emergency_stop(self, why: str) -> bool:
