@@ -67,6 +67,7 @@ from controller.daemon.sdnotify import Notifier
 from controller.daemon.state import LOGGER, REST_DEG, BoundedLog, Snapshot, State
 from controller.robot.health import Failure, HealthMonitor
 from controller.robot.odometry import Odometer
+from controller.robot.power import PowerError, PowerReport, safe_torque_on, write_angle_limits
 from controller.robot.segments import RobotConfig, ServoMap, make_segments
 from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
 from wormcore import protocol as proto
@@ -277,17 +278,30 @@ class Runtime:
 
     async def _take_over(self, torque: proto.TorqueMode) -> None:
         """What start does, and a reconnection again: ``torque`` on the working segments' servos
-        (the failed ones' stay passive), read every servo whole, goals = the angles read."""
+        (the failed ones' stay passive), read every servo whole, goals = the angles read.
+
+        Torque goes on safely (:func:`~controller.robot.power.safe_torque_on`): the angle-limit
+        registers written from the geometry first, then each servo's goal set to its present
+        position and read back; a servo that does not answer or whose goal did not land is left
+        off and logged."""
         ids = self.servo_map.all_ids
         driven = [sid for k in self.working for sid in self.servo_map.ids[k]]
         passive = [sid for sid in ids if sid not in driven]
         async with self._torque_lock:
             if self.latch.latched:
                 torque = proto.TorqueMode.OFF
+            await write_angle_limits(self.bus, self.servo_map)
             if driven:
-                await self.bus.write_register(driven, "torque_enable", int(torque))
+                if torque is proto.TorqueMode.OFF:
+                    await self.bus.write_register(driven, "torque_enable", int(torque))
+                else:
+                    await self._power_up(driven, torque)
             if passive:
-                await self.bus.write_register(passive, "torque_enable", int(self._failed_mode()))
+                mode = self._failed_mode()
+                if mode is proto.TorqueMode.OFF:
+                    await self.bus.write_register(passive, "torque_enable", int(mode))
+                else:
+                    await self._power_up(passive, mode)
             if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
                 await self._torque_off()
                 torque = proto.TorqueMode.OFF
@@ -298,6 +312,31 @@ class Runtime:
         elif missing:
             log.warning("servos_silent_at_start", servos=missing)
         self.goal_angles = self._angles_held()
+
+    async def _power_up(
+        self,
+        servo_ids: list[int],
+        mode: proto.TorqueMode,
+        before_torque: Callable[[], None] | None = None,
+    ) -> PowerReport | None:
+        """``mode`` on ``servo_ids`` without a jump (goal = present, read back, then torque);
+        those left off are logged. None when not one of them answered (the line is silent: the
+        bus link finds out and says so)."""
+        try:
+            report = await safe_torque_on(
+                self.bus, servo_ids, mode=mode, before_torque=before_torque
+            )
+        except PowerError as exc:
+            log.error("torque_on_refused", mode=mode.name.lower(), error=str(exc))
+            return None
+        if report.left_off:
+            log.warning(
+                "servos_left_torque_off",
+                silent=sorted(report.silent),
+                refused=list(report.refused.values()),
+                hint="their goal could not be set to where they stand; torque stays off on them",
+            )
+        return report
 
     def _angles_held(self) -> list[float]:
         return [REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments]
@@ -379,18 +418,20 @@ class Runtime:
 
     async def _torque_on(self, cmd: str) -> None:
         """Torque on every servo, holding the angles they have, for the command ``cmd``;
-        refused (``estopped``) if the estop is latched, before or during the writes."""
+        refused (``estopped``) if the estop is latched, before or during the writes. Each
+        servo's goal is set to its present position and read back before its torque goes on."""
         async with self._torque_lock:
             self.latch.check(cmd)
-            self.goal_angles = self._angles_held()  # hold where the servos are: no jump
-            await self.bus.write_goals(self.servo_map.goals_deg(self.goal_angles, self.working))
-            self.latch.check(cmd)  # an estop while the goals went out: no torque-on after it
-            await self.bus.write_register(
-                self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.ON)
+            await self._power_up(
+                list(self.servo_map.all_ids),
+                proto.TorqueMode.ON,
+                before_torque=lambda: self.latch.check(cmd),  # an estop while the goals went out
             )
             if self.latch.latched:  # an estop while it went out: its torque-off may be first
                 await self._torque_off()
                 raise self.latch.refusal(cmd)
+            await self.schedule.read_whole()
+            self.goal_angles = self._angles_held()  # hold where the servos are: no jump
             self.torque_on = True
 
     # ------------------------------------------------------------------------- the loop
