@@ -114,6 +114,7 @@ sim:
   seed: 0                       # seed of every random fault effect
   wire_time: true               # replies take their real wire time at bus.baud
   faults: null                  # a YAML fault scenario (sim.faults), relative to this file
+  world: null                   # a YAML world (sim.world): how the servos differ from the model, relative to this file
   control_socket: null          # with a wormsim --pty --control PATH on bus.port: that PATH
 
 state_dir: null                 # learned gaits and other state; null: the daemon's default

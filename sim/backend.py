@@ -7,7 +7,8 @@ a ``Backend`` and ``FaultInjector``\\ s of ``controller.bus.backends`` by their 
 (``typing.Protocol``), and what they are given or return is typed by the shapes they need.
 
 - :class:`SimBackend` checks a ``sim://NAME`` port against the config, builds the simulated
-  robot the config describes (unless a test or a harness registered one under NAME already),
+  robot the config describes, in the world ``sim.world`` names (a YAML file, :mod:`sim.world`;
+  none: today's simulator) (unless a test or a harness registered one under NAME already),
   opens it through the pyserial URL handler (:mod:`sim.protocol_sim`; again after a loss: the
   same robot) and lets go of the robot it made.
 - :class:`LocalFaultInjector`: faults into the in-process robot, at once.
@@ -32,6 +33,7 @@ from sim import protocol_sim
 from sim.control import SimControlClient, SimControlRefusedError
 from sim.faults import PARAMETER_OF, Fault, FaultKind, check_targets, load_scenario
 from sim.robot import SimRobot
+from sim.world import World, check_world, load_world
 from wormcore.errors import ConfigError
 from wormcore.layout import default_servo_ids
 from wormcore.params import RobotParams
@@ -179,8 +181,9 @@ class SimBackend:
         """What is wrong with ``url`` and the config it comes with (nothing: an empty list).
 
         The URL's options must agree with the config (each is given in one place), the servos
-        must have the simulator's IDs, and a fault scenario (``sim.faults``) must load and name
-        servos and segments the robot has."""
+        must have the simulator's IDs, a fault scenario (``sim.faults``) must load and name
+        servos and segments the robot has, and a world (``sim.world``) must load and fit the
+        robot."""
         try:
             parsed = protocol_sim.parse_url(url)
         except (serial.SerialException, ValueError) as exc:
@@ -188,6 +191,7 @@ class SimBackend:
         options = context.options
         n_segments = context.world.n_segments
         faults = options.get("faults")
+        world = options.get("world")
         implied: dict[str, tuple[str, object]] = {
             "segments": ("robot.segments", n_segments),
             "seed": ("sim.seed", options.get("seed")),
@@ -223,6 +227,12 @@ class SimBackend:
                 check_targets(loaded, n_segments, {i for ids in context.servo_ids for i in ids})
             except ConfigError as exc:
                 problems.append(Problem("sim.faults", str(exc)))
+        if world is not None:
+            try:
+                ids = {i for segment in context.servo_ids for i in segment}
+                check_world(load_world(world), n_segments, ids, source=world)
+            except ConfigError as exc:
+                problems.append(Problem("sim.world", str(exc)))
         return problems
 
     def open(self, url: str, context: Context) -> serial.SerialBase:
@@ -237,8 +247,12 @@ class SimBackend:
 
     @staticmethod
     def build_robot(context: Context) -> SimRobot:
-        """The simulated robot the config describes: its world, IDs, line, seed and faults."""
+        """The simulated robot the config describes: its model (``context.world``), IDs, line,
+        seed, faults, and the world it lives in (``sim.world``, a YAML file: how the servos
+        differ from the model)."""
         options = context.options
+        world_path = options.get("world")
+        world = load_world(world_path) if world_path else World()
         robot = SimRobot(
             context.world,
             servo_ids=[list(ids) for ids in context.servo_ids],
@@ -246,6 +260,7 @@ class SimBackend:
             wire_time=bool(options.get("wire_time", False)),
             baud=context.baud,
             echo=context.echo,
+            world=world,
         )
         faults = options.get("faults")
         if faults:

@@ -1,9 +1,17 @@
 """``wormsim``: the simulated robot as a separate process behind a pseudo-terminal.
 
     wormsim scenario FILE... [--out DIR] [--keep] [--state-dir DIR]   (the harness: sim.scenario)
-    wormsim --pty [--segments N] [--faults FILE] [--wire-time] [--baud B] [--seed S] [--echo]
-                  [--lockstep PERIOD_S] [--wall-width-mm W] [--friction MU]
+    wormsim --pty [--segments N] [--faults FILE] [--world FILE] [--wire-time] [--baud B]
+                  [--seed S] [--echo] [--lockstep PERIOD_S] [--wall-width-mm W] [--friction MU]
                   [--narrowing X0:X1:W ...] [--report FILE] [--control PATH]
+
+``--world FILE``: the world the servos live in, apart from the onboard model (a YAML
+``world:`` mapping, :mod:`sim.world`; docs/harness.md lists its keys): their physics, per-servo
+current gains and zero offsets, the adapter's latency and echo, power, the servos' baud and IDs,
+the wall (its ``course`` replaces ``--wall-width-mm``, ``--friction`` and ``--narrowing``).
+The line's baud is the terminal's: the speed the client set on its side of the pty, read when
+bytes arrive, so servos at another baud stay silent as on a real line (and the wire time follows
+it).
 
 ``--lockstep PERIOD_S``: the robot's clock advances by PERIOD_S at each goal packet (the start of
 the host's control cycle) instead of following the wall clock: the clock a daemon in lockstep
@@ -26,12 +34,15 @@ is one line on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
+import array
 import errno
+import fcntl
 import heapq
 import os
 import select
 import signal
 import sys
+import termios
 import time
 import tty
 from collections.abc import Sequence
@@ -42,6 +53,7 @@ from sim.clock import MonotonicClock
 from sim.control import SimControlServer
 from sim.faults import check_targets, load_scenario
 from sim.robot import SimRobot
+from sim.world import World, check_world, load_world
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, integer, positive_int
 from wormcore.errors import ConfigError
 from wormcore.params import Course, RobotParams
@@ -65,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--segments", type=positive_int, default=6, help="number of segments (default 6)"
     )
     parser.add_argument("--faults", metavar="FILE", help="YAML fault scenario to inject")
+    parser.add_argument(
+        "--world", metavar="FILE", help="YAML world: how the servos differ from the model"
+    )
     parser.add_argument(
         "--wire-time",
         action="store_true",
@@ -154,15 +169,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     except ValueError as exc:
         return _error(f"bad course: {exc}")
-    robot = SimRobot(
-        RobotParams(n_segments=args.segments, course=course),
-        clock=None if args.lockstep is not None else MonotonicClock(),
-        seed=args.seed,
-        wire_time=args.wire_time,
-        baud=args.baud,
-        echo=args.echo,
-        lockstep_s=args.lockstep,
-    )
+    world: World | None = None
+    if args.world is not None:
+        try:
+            world = load_world(args.world)
+            check_world(world, args.segments, range(1, 4 * args.segments + 1), source=args.world)
+        except ConfigError as exc:
+            return _error(str(exc))
+    try:
+        robot = SimRobot(
+            RobotParams(n_segments=args.segments, course=course),
+            clock=None if args.lockstep is not None else MonotonicClock(),
+            seed=args.seed,
+            wire_time=args.wire_time,
+            baud=args.baud,
+            echo=args.echo,
+            lockstep_s=args.lockstep,
+            world=world,
+        )
+    except ValueError as exc:
+        return _error(str(exc))
     if args.faults is not None:
         try:
             faults = load_scenario(args.faults)
@@ -195,9 +221,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 class _PtyServer:
     """One robot behind the master side of a pseudo-terminal."""
 
-    def __init__(self, robot: SimRobot, master: int, report: TextIO | None = None) -> None:
+    def __init__(
+        self, robot: SimRobot, master: int, report: TextIO | None = None, slave: int | None = None
+    ) -> None:
         self.robot = robot
         self.master = master
+        self.slave = slave
         self.report = report
         self._reported_s = -1.0
         self._late: list[tuple[float, int, bytes]] = []
@@ -216,6 +245,10 @@ class _PtyServer:
             raise
         if not data:
             return
+        if self.slave is not None:
+            baud = tty_baud(self.slave)  # as the client set it: its bytes went at that speed
+            if baud is not None and baud != self.robot.line_baud:
+                self.robot.line_baud = baud
         start = time.monotonic()
         for delay, chunk in self.robot.process(data):
             if delay <= 0.0 and not self._late:
@@ -249,6 +282,37 @@ class _PtyServer:
         self.overrun_bytes += len(data) - written
 
 
+#: Linux: the termios2 ioctl and the flag of a speed given as a number (pyserial's names).
+_TCGETS2 = 0x802C542A
+_BOTHER = 0o010000
+_SPEEDS: dict[int, int] = {
+    getattr(termios, name): int(name[1:])
+    for name in dir(termios)
+    if name[:1] == "B" and name[1:].isdigit() and name != "B0"
+}
+
+
+def tty_baud(fd: int) -> int | None:
+    """The output speed of the terminal ``fd`` in baud (None when it cannot be told).
+
+    A standard rate is a ``B...`` code of termios; any other (14400, 28800, 76800, 153600 for
+    Futaba's rates) is set with ``BOTHER`` and read back with the termios2 ioctl, as pyserial
+    sets it."""
+    try:
+        speed = termios.tcgetattr(fd)[5]
+    except termios.error:
+        return None
+    rate = _SPEEDS.get(speed)
+    if rate is not None or speed != _BOTHER:
+        return rate
+    buf = array.array("I", [0] * 64)
+    try:
+        fcntl.ioctl(fd, _TCGETS2, buf)
+    except OSError:
+        return None
+    return int(buf[10]) or None  # c_ospeed
+
+
 def serve_pty(
     robot: SimRobot, report: TextIO | None = None, control: SimControlServer | None = None
 ) -> int:
@@ -274,7 +338,7 @@ def serve_pty(
     signal.set_wakeup_fd(wake_w)
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    server = _PtyServer(robot, master, report)
+    server = _PtyServer(robot, master, report, slave)
     print(path, flush=True)
     ids = [sid for segment in robot.servo_ids for sid in segment]
     print(

@@ -24,6 +24,11 @@ it creates a default :class:`~sim.robot.SimRobot` on the real-time clock from th
 registers it, so a reopened port talks to the same robot. Options given for an existing robot
 must agree with it.
 
+The port's baudrate is the line's (:attr:`SimRobot.line_baud <sim.robot.SimRobot.line_baud>`):
+set when the port opens and whenever the host changes it, so servos listening at another baud
+(a world's ``servo_baud``, or after a baud change and a reboot) are silent until the host's port
+runs at theirs.
+
 The receive side is an ``os.pipe``: reply bytes are written into it when they become due (at
 once, or from one delivery thread when wire time or a slow fault delays them), ``fileno()`` is
 its read end, so ``loop.add_reader(port.fileno(), ...)`` works exactly as on a real tty.
@@ -313,6 +318,7 @@ class Serial(SerialBase):
             raise SerialException("Port is already open.")
         url = self.from_url(self.port)
         robot = _robot_for(url, int(self.baudrate))
+        robot.line_baud = int(self.baudrate)
         self.robot = robot
         self.robot_name = url.name
         self._rx_r, self._rx_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
@@ -337,7 +343,10 @@ class Serial(SerialBase):
         self._rx_r = self._rx_w = self._cancel_r = self._cancel_w = -1
 
     def _reconfigure_port(self, *args: Any, **kwargs: Any) -> None:
-        """Line settings mean nothing to the simulator (its wire time uses its own baud)."""
+        """The baudrate is the line's (the servos hear only their own baud; the wire time
+        follows it); the other line settings mean nothing to the simulator."""
+        if self.robot is not None:
+            self.robot.line_baud = int(self.baudrate)
 
     def _update_rts_state(self) -> None:
         pass

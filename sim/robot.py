@@ -33,10 +33,25 @@ Modelling choices beyond ``DESIGN.md``:
 - Slow replies are held back: ``handle`` returns only bytes whose time has come on the clock;
   the rest come out of a later ``handle`` or ``poll``. Transports that model time themselves use
   ``process``, which gives every chunk with its delay.
+
+The world (:class:`sim.world.World`; by default today's simulator) may differ from the onboard
+model: its servo physics replace ``params.servo`` and its course ``params.course`` (``params``
+is then the world's); each servo's current gain, offset and idle current act in
+:class:`~sim.servo.SimServo`, its zero offset here (in the mechanism: the shaft reads
+``sign theta / 2 + offset + zero_offset``); the line's latency, echo, power and baud here. A servo
+hears a packet only when the servos have power and the line's baud (:attr:`SimRobot.line_baud`,
+which the transport sets) is the one it listens at; in a world without ``servo_baud`` (today's
+simulator) every servo hears at any line baud until the first servo powers on with another baud
+code than it had (a baud change: from then on each hears only its own baud). Servos with the
+same ID all act on a packet, and when two or more answer, their replies collide on the line
+(:func:`collide`): the host reads the garbled bytes, not two clean packets. A missing servo
+(``world.servo_ids``: null) never hears anything; an extra one (``world.extra_servo_ids``)
+answers as any servo but drives nothing.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 import random
@@ -46,7 +61,8 @@ from dataclasses import dataclass
 
 from sim.clock import Clock, ManualClock, MonotonicClock
 from sim.faults import Fault, FaultKind, check_targets
-from sim.servo import SimAssumptions, SimServo
+from sim.servo import BAUD_RATE_CODE, SimAssumptions, SimServo
+from sim.world import World, check_world
 from wormcore.errors import ConfigError
 from wormcore.kinematics import Body
 from wormcore.layout import (
@@ -58,6 +74,7 @@ from wormcore.layout import (
 )
 from wormcore.params import RobotParams
 from wormcore.protocol import (
+    BAUD_RATE_CODES,
     BITS_PER_BYTE,
     BROADCAST_ID,
     MAX_SERVO_ID,
@@ -97,14 +114,66 @@ class ServoState:
 
 #: Requests up to this size are remembered by their bytes (see SimRobot._frame).
 _CACHED_PACKET_BYTES = 32
-#: In lockstep the clock advances at each long write of goal positions: a control cycle's start
-#: (other long writes, torque on or off, come between cycles and take no time of their own).
+#: In lockstep the clock advances at each long write of goal positions alone: a control cycle's
+#: start (other long writes, torque on or off, or the goals and goal times a safe torque-on presets
+#: to the present positions, come between cycles and take no time of their own).
 _GOAL_ADDRESS = REGISTER["goal_position"].address
+_GOAL_RECORD_LENGTH = 1 + REGISTER["goal_position"].size  # the servo ID and the goal
 #: A stuck servo shows (``faults_showing``) once its goal is this far from where it sticks.
 STUCK_AWAY_DEG = 1.0
 _DECODE_CACHE_SIZE = 4096
 _OFF = TorqueMode.OFF
 _SPECIAL_FLAGS = int(CommandFlag.WRITE_FLASH | CommandFlag.REBOOT | CommandFlag.FACTORY_RESET)
+_BAUD_CODE_OF = {baud: code for code, baud in BAUD_RATE_CODES.items()}
+
+
+def _uart_bits(data: bytes) -> list[int]:
+    """The line levels of ``data`` sent 8N1: per byte a start bit (0), 8 data bits LSB first,
+    a stop bit (1)."""
+    bits: list[int] = []
+    for byte in data:
+        bits.append(0)
+        bits.extend((byte >> k) & 1 for k in range(8))
+        bits.append(1)
+    return bits
+
+
+def collide(replies: Sequence[tuple[bytes, int]]) -> bytes:
+    """What a host's UART reads when several servos drive the line at once.
+
+    ``replies`` are (bytes, start in bit times after the first one). The line is the AND of
+    every driver's level (idle high: a driver sending 0 wins); the receiver finds each start bit,
+    samples eight data bits, and reads a byte whose stop bit is low (a framing error) as 0x00, as
+    Linux does with neither IGNPAR nor PARMRK set, then waits for the line to go high. Two
+    servos never start within the same bit: their return delays and clocks differ, so even equal
+    replies garble each other.
+    """
+    length = max(start + BITS_PER_BYTE * len(data) for data, start in replies)
+    line = [1] * length
+    for data, start in replies:
+        for i, bit in enumerate(_uart_bits(data), start):
+            if not bit:
+                line[i] = 0
+    out = bytearray()
+    i = 0
+    while i < length:
+        if line[i]:
+            i += 1
+            continue
+        value = 0
+        for k in range(8):
+            j = i + 1 + k
+            if j >= length or line[j]:
+                value |= 1 << k
+        stop = i + 9
+        i += BITS_PER_BYTE
+        if stop < length and not line[stop]:
+            out.append(0)  # framing error
+            while i < length and not line[i]:
+                i += 1
+        else:
+            out.append(value)
+    return bytes(out)
 
 
 class SimRobot:
@@ -118,10 +187,16 @@ class SimRobot:
     :data:`DEFAULT_CALIBRATION`). Fault times (``Fault.at_s``) count from the robot's creation;
     a fault with a ``duration_s`` clears itself that long after it took effect, on this clock.
     ``lockstep_s``: the clock is a :class:`ManualClock` that every long write of goal positions
-    (the host's goal write, which starts each control cycle) advances by that period; other long
-    writes (torque on or off) do not. So the robot's time is the
+    alone (the host's goal write, which starts each control cycle) advances by that period; other
+    long writes (torque on or off, goals with goal times) do not. So the robot's time is the
     host's cycle count times its period, however fast either side runs: the clock a daemon in
     lockstep mode shares with it.
+
+    ``world`` (:class:`sim.world.World`, default: today's simulator) is how the world differs
+    from ``params``, the onboard model (see the module docstring). ``baud`` and ``echo`` are the
+    line as configured; the world's ``echo`` (when given) is the adapter's own
+    (:attr:`adapter_echo`), and :attr:`line_baud` the speed the host's port runs at now (the
+    transport sets it; the wire time follows it).
 
     Thread-safe: ``handle``, ``process``, ``poll``, ``advance_to``, ``inject``, ``clear`` and the
     snapshots take the robot's lock, so a transport thread and a test can share one robot.
@@ -141,11 +216,25 @@ class SimRobot:
         calibration: Sequence[JointCalibration] = DEFAULT_CALIBRATION,
         assumptions: SimAssumptions | None = None,
         lockstep_s: float | None = None,
+        world: World | None = None,
     ) -> None:
-        self.params = params if params is not None else RobotParams()
+        self.world = world if world is not None else World()
+        given = params if params is not None else RobotParams()
+        w = self.world
+        if w.servo is not None or w.course is not None:
+            given = dataclasses.replace(
+                given,
+                servo=given.servo if w.servo is None else w.servo,
+                course=given.course if w.course is None else w.course,
+            )
+        self.params = given
         n = self.params.n_segments
         ids = servo_ids if servo_ids is not None else default_servo_ids(n)
         self._check_ids(ids, n)
+        try:
+            check_world(w, n, {sid for segment in ids for sid in segment})
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
         if not (tick_s > 0.0 and math.isfinite(tick_s)):
             raise ValueError(f"tick_s must be finite and > 0, got {tick_s}")
         if baud <= 0:
@@ -168,6 +257,10 @@ class SimRobot:
         self.wire_time = bool(wire_time)
         self.baud = int(baud)
         self.echo = bool(echo)
+        self.adapter_echo = self.echo if w.echo is None else w.echo
+        self._line_baud = self.baud
+        self._powered = w.powered
+        self._latency_s = w.reply_latency_s
         self.calibration = tuple(calibration)
         self.assumptions = assumptions if assumptions is not None else SimAssumptions()
         self._lock = threading.Lock()
@@ -179,29 +272,69 @@ class SimRobot:
         self._segments = tuple(
             tuple(range(k * SERVOS_PER_SEGMENT, (k + 1) * SERVOS_PER_SEGMENT)) for k in range(n)
         )
-        # JointCalibration's sign and offset per servo index: the tick loop below applies its
-        # formula inline (position = sign * theta / 2 + offset), as the sub-steps are hot
+        # JointCalibration's sign and offset per servo index (plus the world's zero offset of
+        # that servo): the tick loop below applies its formula inline (position = sign * theta /
+        # 2 + offset), as the sub-steps are hot
         self._calibrations = tuple(self.calibration) * n
+        configured = [sid for segment in ids for sid in segment]
+        own = [w.servo_world(sid) for sid in configured]
         self._signs = tuple(c.sign for c in self._calibrations)
-        self._offsets = tuple(c.offset_deg for c in self._calibrations)
+        self._offsets = tuple(
+            c.offset_deg + o.zero_offset_deg for c, o in zip(self._calibrations, own, strict=True)
+        )
+        real: list[int | None] = list(configured)
+        if w.servo_ids is not None:
+            rows = w.servo_ids
+            real = [
+                rows[k][slot] if k < len(rows) and slot < len(rows[k]) else None
+                for k in range(n)
+                for slot in range(SERVOS_PER_SEGMENT)
+            ]
+        answering = [c if r is None else r for c, r in zip(configured, real, strict=True)]
+        if w.servo_baud is not None:
+            baud_code = _BAUD_CODE_OF[w.servo_baud]
+        else:  # the line's: whatever the host's port runs at, until a baud change
+            baud_code = _BAUD_CODE_OF.get(self.baud, BAUD_RATE_CODE)
+        self._any_baud = w.servo_baud is None
         self.servos: tuple[SimServo, ...] = tuple(
+            SimServo(
+                answering[i],
+                spec,
+                assumptions=self.assumptions,
+                position_deg=self._servo_position(
+                    i, self._body.actual_deg[i // SERVOS_PER_SEGMENT]
+                ),
+                rng=self._noise_rng,
+                world=own[i],
+                power_on_goal=w.power_on_goal,
+                baud_code=baud_code,
+            )
+            for i in range(len(configured))
+        )
+        #: servo indices with no servo in their place on the line (world.servo_ids: null)
+        self.missing: frozenset[int] = frozenset(i for i, sid in enumerate(real) if sid is None)
+        #: servos on the line that belong to no segment (world.extra_servo_ids)
+        self.extra_servos: tuple[SimServo, ...] = tuple(
             SimServo(
                 sid,
                 spec,
                 assumptions=self.assumptions,
-                position_deg=self._servo_position(
-                    SERVOS_PER_SEGMENT * k + slot, self._body.actual_deg[k]
-                ),
                 rng=self._noise_rng,
+                power_on_goal=w.power_on_goal,
+                baud_code=baud_code,
             )
-            for k, segment in enumerate(ids)
-            for slot, sid in enumerate(segment)
+            for sid in w.extra_servo_ids
+        )
+        self._line_servos = (
+            tuple(s for i, s in enumerate(self.servos) if i not in self.missing) + self.extra_servos
         )
         self._by_id: dict[int, list[SimServo]] = {}
+        self._hearing: tuple[SimServo, ...] = ()
+        self._hearing_by_id: dict[int, list[SimServo]] = {}
         self._index_ids()
         self._framer = Framer("command")
         self._decoded: dict[bytes, CommandPacket] = {}
-        self._byte_s = BITS_PER_BYTE / self.baud
+        self._byte_s = BITS_PER_BYTE / self._line_baud
         self._t0 = self.clock.now()
         self._ticks = 0
         self._next_tick_at = self._t0  # clock time from which advance_to has work to do
@@ -245,12 +378,69 @@ class SimRobot:
                 seen.add(sid)
 
     def _index_ids(self) -> None:
+        """The servos on the line by ID, and those that hear a packet now (the wire's)."""
         self._by_id = {}
-        for servo in self.servos:
+        for servo in self._line_servos:
             self._by_id.setdefault(servo.servo_id, []).append(servo)
+        baud = self._line_baud
+        any_baud = self._any_baud
+        self._hearing = (
+            tuple(s for s in self._line_servos if any_baud or s.listen_baud == baud)
+            if self._powered
+            else ()
+        )
+        self._hearing_by_id = {}
+        for servo in self._hearing:
+            self._hearing_by_id.setdefault(servo.servo_id, []).append(servo)
 
     def _servo_position(self, index: int, segment_angle_deg: float) -> float:
-        return self._calibrations[index].servo_deg(segment_angle_deg)
+        return self._signs[index] * segment_angle_deg * 0.5 + self._offsets[index]
+
+    # ----------------------------------------------------------------------------------------
+    # The line as the host's side sets it
+
+    @property
+    def line_baud(self) -> int:
+        """The baud the host's port runs at (the transport sets it; at first ``baud``). A servo
+        answers only at the baud it listens at; the wire time follows it."""
+        return self._line_baud
+
+    @line_baud.setter
+    def line_baud(self, baud: int) -> None:
+        baud = int(baud)
+        if baud <= 0:
+            raise ValueError(f"line_baud must be > 0, got {baud}")
+        with self._lock:
+            if baud == self._line_baud:
+                return
+            self._line_baud = baud
+            self._byte_s = BITS_PER_BYTE / baud
+            self._index_ids()
+
+    @property
+    def powered(self) -> bool:
+        """Whether the servos have power. Switching it on is a power-on of every servo (RAM to
+        its power-on values, the ROM from flash); off, they go limp and hear nothing."""
+        return self._powered
+
+    @powered.setter
+    def powered(self, on: bool) -> None:
+        with self._lock:
+            on = bool(on)
+            if on == self._powered:
+                return
+            now = self._now_elapsed()
+            self._advance_to(self.clock.now())
+            for servo in (*self.servos, *self.extra_servos):
+                if on:
+                    baud = servo.listen_baud
+                    servo.power_on(now)
+                    self._any_baud = self._any_baud and servo.listen_baud == baud
+                else:
+                    servo.power_off()
+            self._powered = on
+            self._at_rest = False
+            self._index_ids()
 
     # ----------------------------------------------------------------------------------------
     # Ground truth (read only)
@@ -290,7 +480,7 @@ class SimRobot:
         return [[self.servos[i].servo_id for i in seg] for seg in self._segments]
 
     def servo(self, servo_id: int) -> SimServo:
-        """The simulated servo answering to ``servo_id`` (for inspection)."""
+        """The simulated servo answering to ``servo_id`` (for inspection; an extra servo too)."""
         found = self._by_id.get(servo_id)
         if not found:
             raise KeyError(f"no servo with ID {servo_id}")
@@ -346,8 +536,9 @@ class SimRobot:
         ``duration_s`` it clears itself that long after.
         """
         with self._lock:
+            mechanism = {s.servo_id for i, s in enumerate(self.servos) if i not in self.missing}
             try:
-                check_targets([fault], self.n_segments, self._by_id.keys(), path="fault")
+                check_targets([fault], self.n_segments, mechanism, path="fault")
             except ConfigError as exc:
                 raise ValueError(str(exc).removeprefix("fault[0].")) from None
             targets: tuple[int, ...] = ()
@@ -479,6 +670,25 @@ class SimRobot:
     # ----------------------------------------------------------------------------------------
     # Physics
 
+    def straighten(self, angle_deg: float = 0.0) -> list[int]:
+        """A person's hands hold the links: every segment no servo drives (torque off, or dead)
+        is put at ``angle_deg`` (``wormctl calibrate zero`` asks for the links held straight).
+        A driven segment cannot be moved by hand and stays. Returns the segments placed."""
+        with self._lock:
+            self._advance_to(self.clock.now())
+            placed = []
+            for k, members in enumerate(self._segments):
+                driven = any(
+                    not self.servos[i].dead and self.servos[i].torque_mode is not _OFF
+                    for i in members
+                )
+                if not driven:
+                    self._body.place(k, angle_deg)
+                    placed.append(k)
+            self._settle_servos(0.0)
+            self._at_rest = False
+            return placed
+
     def advance_to(self, t_s: float) -> None:
         """Integrate the physics up to clock time ``t_s`` (whole ticks; never backward)."""
         with self._lock:
@@ -506,7 +716,7 @@ class SimRobot:
     def _rest(self, max_ticks: int) -> None:
         """Nothing moves: only temperatures change, exactly; stop before a thermal cut-out."""
         tick = self.tick_s
-        first_cutout = min(s.time_to_cutout_s() for s in self.servos)
+        first_cutout = min(s.time_to_cutout_s() for s in (*self.servos, *self.extra_servos))
         n = max_ticks
         if first_cutout < n * tick:
             n = math.floor(first_cutout / tick)
@@ -516,6 +726,8 @@ class SimRobot:
         dt = n * tick
         tripped = False
         for servo in self.servos:
+            tripped = servo.heat(dt) or tripped
+        for servo in self.extra_servos:
             tripped = servo.heat(dt) or tripped
         self._ticks += n
         if tripped:
@@ -530,6 +742,9 @@ class SimRobot:
             moved = s.slew(dt)
             s.moved = moved
             moved_any = moved_any or moved
+        for s in self.extra_servos:  # on the line, in no segment: free servos
+            s.step(dt)
+            moved_any = moved_any or s.moved
         body = self._body
         angles_before = body.actual_deg
         free_before = body.free_deg
@@ -653,6 +868,8 @@ class SimRobot:
                 position = signs[i] * angles[i // SERVOS_PER_SEGMENT] * 0.5 + offsets[i]
             tripped = s.settle(position, dt, supply) or tripped
             total_ma += s.current_ma
+        for s in self.extra_servos:
+            total_ma += s.current_ma
         self._supply_v = (
             self.params.servo.supply_voltage_v
             - self.assumptions.supply_resistance_ohm * total_ma * 0.001
@@ -684,9 +901,9 @@ class SimRobot:
         elapsed = now - self._t0
         out: list[tuple[float, bytes]] = []
         line_s = len(data) * self._byte_s if self.wire_time else 0.0
-        if self.echo and data:
+        if self.adapter_echo and data:
             out.append((line_s, data))
-        by_id = self._by_id
+        by_id = self._hearing_by_id
         for item in self._frame(data):
             if isinstance(item, FrameError):
                 self.frame_errors += 1
@@ -699,6 +916,7 @@ class SimRobot:
                     self.lockstep_s is not None
                     and isinstance(self.clock, ManualClock)
                     and item.address == _GOAL_ADDRESS
+                    and item.length == _GOAL_RECORD_LENGTH
                 ):
                     # a control cycle begins: the previous one's goals acted for one period
                     self.clock.advance(self.lockstep_s)
@@ -714,7 +932,9 @@ class SimRobot:
                 continue
             if not isinstance(item, CommandPacket):
                 continue
-            targets = self.servos if item.servo_id == BROADCAST_ID else by_id.get(item.servo_id, ())
+            targets = (
+                self._hearing if item.servo_id == BROADCAST_ID else by_id.get(item.servo_id, ())
+            )
             if item.flags & _SPECIAL_FLAGS or (
                 item.count
                 and item.data
@@ -724,10 +944,16 @@ class SimRobot:
                 )
             ):
                 self._at_rest = False
+            first: SimServo | None = None  # the first servo to answer, and its reply
+            first_reply = b""
+            collided: list[tuple[SimServo, bytes]] | None = None  # all, when several answer
             for servo in targets:
                 old_id = servo.servo_id
+                old_baud = servo.listen_baud
                 reply = servo.handle(item, elapsed)
-                if servo.servo_id != old_id:
+                if servo.servo_id != old_id or servo.listen_baud != old_baud:
+                    if servo.listen_baud != old_baud:
+                        self._any_baud = False  # a baud change: each servo hears only its own
                     self._index_ids()
                 if not reply:
                     continue
@@ -737,16 +963,46 @@ class SimRobot:
                     servo.replies_dropped += 1
                     continue
                 servo.replies_sent += 1
-                if self.wire_time:
-                    line_s += return_delay_s(servo.return_delay_code) + len(reply) * self._byte_s
-                    delay = line_s + servo.reply_delay_s
+                if first is None:
+                    first, first_reply = servo, reply
+                elif collided is None:
+                    collided = [(first, first_reply), (servo, reply)]
                 else:
-                    delay = servo.reply_delay_s
-                if self._line_corrupt_p or self._line_drop_p:
-                    reply = self._line_faults(reply)
-                if reply:
-                    out.append((delay, reply))
+                    collided.append((servo, reply))
+            if first is None:
+                continue
+            if collided is None:
+                servo, reply, reply_delay_s = first, first_reply, first.reply_delay_s
+            else:  # servos with the same ID: their replies garble each other on the line
+                servo, reply, reply_delay_s = self._collision(collided)
+            if self.wire_time:
+                line_s += return_delay_s(servo.return_delay_code) + len(reply) * self._byte_s
+                delay = line_s + reply_delay_s
+            else:
+                delay = reply_delay_s
+            delay += self._latency_s
+            if self._line_corrupt_p or self._line_drop_p:
+                reply = self._line_faults(reply)
+            if reply:
+                out.append((delay, reply))
         return out
+
+    def _collision(
+        self, answers: Sequence[tuple[SimServo, bytes]]
+    ) -> tuple[SimServo, bytes, float]:
+        """The first servo to answer, the bytes the line carries, the latest slow-fault delay.
+
+        Each servo starts after its own return delay, and a bit later than the one before it
+        (their clocks differ), in whole bit times (see :func:`collide`)."""
+        bit_s = self._byte_s / BITS_PER_BYTE
+        delays = [return_delay_s(s.return_delay_code) for s, _ in answers]
+        first = min(delays)
+        starts = [round((d - first) / bit_s) + j for j, d in enumerate(delays)]
+        garbled = collide(
+            [(reply, start) for (_, reply), start in zip(answers, starts, strict=True)]
+        )
+        leader = answers[delays.index(first)][0]
+        return leader, garbled, max(s.reply_delay_s for s, _ in answers)
 
     def _frame(
         self, data: bytes

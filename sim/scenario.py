@@ -23,6 +23,10 @@ A scenario::
       - {kind: weak, servo: 9, factor: 0.5, at_cycle: 300}   # a control cycle,
       - {kind: stuck, servo: 10, at_step: 10}            # or when gait step N begins;
       - {kind: intermittent, servo: 22, fraction: 0.3, at_s: 2.0, duration_s: 5.0}
+    world:                        # optional: how the servos differ from the onboard model
+      servo: {idle_current_ma: 80}                       # (sim.world; wormsim --world)
+      servos: {5: {current_gain: 2.0, zero_offset_deg: 6}}
+      reply_latency_s: 0.001
     expect:
       detected_segments: [2]      # in this order; [] for none
       detect_cycles_max: 3        # or detect_steps_max
@@ -67,6 +71,7 @@ from controller.tools.wormctl import request_sync, wait_for_daemon
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
 from sim.faults import fault_from_dict
+from sim.world import check_world, world_from_mapping
 from wormcore.cliutil import EXIT_USAGE, OneLineParser
 from wormcore.errors import ConfigError
 from wormcore.params import RobotParams
@@ -84,6 +89,7 @@ SCENARIO_KEYS = {
     "health",
     "refine",
     "stored_gaits",
+    "world",
 }
 EXPECT_KEYS = {
     "detected_segments",
@@ -136,8 +142,20 @@ def load_scenario_file(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: faults: expected a list of faults, got {data['faults']!r}")
     for i, fault in enumerate(data["faults"]):
         _check_fault(path, i, fault)
+    if data.get("world") is not None:
+        _check_world(path, data["world"], data["segments"])
     data["expect"] = expect
     return data
+
+
+def _check_world(path: Path, world: object, segments: object) -> None:
+    """A scenario's world is a sim.world mapping that fits its robot."""
+    try:
+        loaded = world_from_mapping(world, "world")
+        if isinstance(segments, int) and not isinstance(segments, bool) and segments > 0:
+            check_world(loaded, segments, range(1, 4 * segments + 1))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def _check_fault(path: Path, i: int, fault: object) -> None:
@@ -203,6 +221,10 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
     ]  # fmt: skip
     for x0, x1, width in course.get("narrowings", []):
         sim_cmd += ["--narrowing", f"{x0}:{x1}:{width}"]
+    if scenario.get("world") is not None:
+        world_path = workdir / "world.yaml"
+        world_path.write_text(yaml.safe_dump({"world": scenario["world"]}))
+        sim_cmd += ["--world", str(world_path)]
     sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
     daemon: subprocess.Popen[bytes] | None = None
     polls: list[dict[str, Any]] = []

@@ -13,9 +13,17 @@ reverse flag only flips the sign between the registers and the mechanism.
 Figures the datasheet does not give are collected in :class:`SimAssumptions`, the one place for
 them; every one of them is a guess, to be replaced by a measurement on real hardware. Behaviour
 assumed where the manuals are silent: at power-on and after a reboot the goal register holds the
-present position (enabling torque does not jump); with torque off the electronics still draw the
-idle current; a flash write keeps the servo deaf for ``flash_write_s``; the bad-packet flag
-(0x02) is reported in the first reply after the bad packet, then cleared.
+present position (enabling torque does not jump; ``power_on_goal="zero"``: it holds 0, so
+enabling torque moves the shaft toward 0, as on a servo whose goal was never preset); with
+torque off the electronics still draw the idle current; a flash write keeps the servo deaf for
+``flash_write_s``; the bad-packet flag (0x02) is reported in the first reply after the bad
+packet, then cleared; a new ID takes effect at once (the flash write and the reboot go to the new
+ID), a new baud-rate code at the next power-on or reboot.
+
+A servo listens at the baud of the ROM code it last powered on with (``listen_baud``; the wire,
+:class:`sim.robot.SimRobot`, checks it against the host's line). How one real servo's current
+differs from the model (gain, offset, own idle current) comes from a
+:class:`sim.world.ServoWorld`.
 """
 
 from __future__ import annotations
@@ -26,9 +34,11 @@ import struct
 from dataclasses import dataclass
 from typing import Final
 
+from sim.world import PowerOnGoal, ServoWorld
 from wormcore.params import ServoSpec
 from wormcore.protocol import (
     ACK_BYTE,
+    BAUD_RATE_CODES,
     BROADCAST_ID,
     MAX_SERVO_ID,
     MEMORY_SIZE,
@@ -107,6 +117,7 @@ _GOAL_TIME = _ADDR["goal_time"]
 _MAX_TORQUE = _ADDR["max_torque"]
 _TORQUE_ENABLE = _ADDR["torque_enable"]
 _SERVO_ID = _ADDR["servo_id"]
+_BAUD_CODE = _ADDR["baud_rate_code"]
 _REVERSE = _ADDR["reverse"]
 _RETURN_DELAY = _ADDR["return_delay_code"]
 _CW_LIMIT = _ADDR["cw_angle_limit"]
@@ -213,6 +224,7 @@ class SimServo:
         "_ambient_c",
         "_c_per_ma",
         "_cap",
+        "_driving_idle_ma",
         "_extra_c",
         "_extra_heat_w",
         "_flash",
@@ -228,6 +240,7 @@ class SimServo:
         "_stiffness",
         "_temperature_limit_c",
         "_weak_factor",
+        "_zero_goal",
         "assumptions",
         "bad_packet",
         "broken_link",
@@ -235,6 +248,7 @@ class SimServo:
         "current_ma",
         "dead",
         "direction",
+        "listen_baud",
         "max_torque_pct",
         "memory",
         "moved",
@@ -265,14 +279,25 @@ class SimServo:
         assumptions: SimAssumptions | None = None,
         position_deg: float = 0.0,
         rng: random.Random | None = None,
+        world: ServoWorld | None = None,
+        power_on_goal: PowerOnGoal = "present",
+        baud_code: int = BAUD_RATE_CODE,
     ) -> None:
         if not MIN_SERVO_ID <= servo_id <= MAX_SERVO_ID:
             raise ValueError(f"servo ID must be {MIN_SERVO_ID}..{MAX_SERVO_ID}, got {servo_id}")
+        if baud_code not in BAUD_RATE_CODES:
+            raise ValueError(f"baud_code must be one of {sorted(BAUD_RATE_CODES)}, got {baud_code}")
+        if power_on_goal not in ("present", "zero"):
+            raise ValueError(f"power_on_goal must be 'present' or 'zero', got {power_on_goal!r}")
         self.spec = spec if spec is not None else ServoSpec()
         self.assumptions = assumptions if assumptions is not None else SimAssumptions()
+        own = world if world is not None else ServoWorld()
         self._rng = rng if rng is not None else random.Random(servo_id)
         self.memory = factory_memory(servo_id)
+        self.memory[_BAUD_CODE] = baud_code
         self._flash = bytes(self.memory[:RAM_START])
+        self.listen_baud = BAUD_RATE_CODES[baud_code]
+        self._zero_goal = power_on_goal == "zero"
         self.servo_id = servo_id
         self.direction = 1
         self._goal_raw_limits = (round(CCW_ANGLE_LIMIT_DEG * 10), round(CW_ANGLE_LIMIT_DEG * 10))
@@ -285,9 +310,12 @@ class SimServo:
         a = self.assumptions
         self._stiffness = spec.stiffness_nm_per_deg
         self._speed_limit = spec.speed_deg_per_s
-        self._idle_ma = spec.idle_current_ma
-        self._moving_extra_ma = spec.moving_current_ma - spec.idle_current_ma
-        self._ma_per_nm = spec.ma_per_nm
+        # the world's differences as plain floats (settle runs every tick for every servo)
+        gain = own.current_gain
+        self._idle_ma = spec.idle_current_ma if own.idle_current_ma is None else own.idle_current_ma
+        self._moving_extra_ma = (spec.moving_current_ma - spec.idle_current_ma) * gain
+        self._ma_per_nm = spec.ma_per_nm * gain
+        self._driving_idle_ma = self._idle_ma + own.current_offset_ma
         self._c_per_ma = a.thermal_resistance_c_per_w * spec.supply_voltage_v * 0.001
         self._ambient_c = a.ambient_c
         self._extra_heat_w = 0.0
@@ -297,7 +325,7 @@ class SimServo:
         self.setpoint_deg = self.position_deg
         self.speed_deg_per_s = 0.0
         self.torque_nm = 0.0
-        self.current_ma = self.spec.idle_current_ma
+        self.current_ma = self._idle_ma
         self.temperature_c = self.assumptions.ambient_c
         self.voltage_v = self.spec.supply_voltage_v
         self.moved = False
@@ -322,20 +350,36 @@ class SimServo:
     # Registers
 
     def _power_on(self, now_s: float) -> None:
-        """RAM to its power-on values: torque off, goal = where the shaft is (no jump on enable)."""
+        """RAM to its power-on values: torque off, goal = where the shaft is (no jump on enable;
+        with ``power_on_goal="zero"``: 0); the baud it listens at from the ROM."""
         fresh = factory_memory(self.servo_id)
         self.memory[RAM_START:] = fresh[RAM_START:]
         self._sync_rom()
+        # the baud it listens at until the next power-on (an unknown code: none at all)
+        self.listen_baud = BAUD_RATE_CODES.get(self.memory[_BAUD_CODE], 0)
         self.torque_mode = TorqueMode.OFF
         self.max_torque_pct = 100
         self._refresh_cap()
         self.thermal_error = False
         self.bad_packet = False
-        goal = self._clamp_goal(round(self.position_deg * self.direction * 10))
+        raw = 0 if self._zero_goal else round(self.position_deg * self.direction * 10)
+        goal = self._clamp_goal(raw)
         self.memory[_GOAL : _GOAL + 2] = goal.to_bytes(2, "little", signed=True)
         self._goal_deg = goal * 0.1 * self.direction
         self._goal_set_at_s = now_s
         self._move_rate = self.spec.speed_deg_per_s
+
+    def power_on(self, now_s: float) -> None:
+        """Power comes (back): the ROM from flash, RAM to its power-on values (as a reboot)."""
+        self.memory[:RAM_START] = self._flash
+        self.busy_until_s = -math.inf
+        self._power_on(now_s)
+
+    def power_off(self) -> None:
+        """Power goes: the torque with it (the shaft is limp until power and torque return)."""
+        self.torque_mode = TorqueMode.OFF
+        self.memory[_TORQUE_ENABLE] = TorqueMode.OFF
+        self._refresh_cap()
 
     def _sync_rom(self) -> None:
         memory = self.memory
@@ -626,13 +670,16 @@ class SimServo:
             if self.torque_mode is TorqueMode.OFF:  # limp: the setpoint follows the shaft
                 self.setpoint_deg = position_deg
                 tau = 0.0
+                base = self._idle_ma
             elif self.broken_link or cap <= 0.0:
                 tau = 0.0
-            else:
+                base = self._idle_ma
+            else:  # driving: servos fighting each other draw the world's offset too
                 tau = self._stiffness * (self.setpoint_deg - position_deg)
                 tau = cap if tau > cap else -cap if tau < -cap else tau
+                base = self._driving_idle_ma
             self.torque_nm = tau
-            current = self._idle_ma + (tau if tau >= 0.0 else -tau) * self._ma_per_nm
+            current = base + (tau if tau >= 0.0 else -tau) * self._ma_per_nm
             self.current_ma = current + self._moving_extra_ma if self.moved else current
         return self.heat(dt_s)
 

@@ -623,6 +623,18 @@ class Body:
     # ----------------------------------------------------------------------------------------
     # Forces and motion
 
+    def place(self, segment: int, angle_deg: float) -> None:
+        """A hand puts a segment at ``angle_deg`` (clipped to the geometry, and to its wall):
+        its free and actual angle both; the tail stays where it is."""
+        free = list(self._free)
+        free[segment] = self.clip(float(angle_deg))
+        self._free = tuple(free)
+        self._set_actual(self._free)
+        contact = self.contact_deg
+        self._set_actual(
+            tuple(self.clip(min(f, c)) for f, c in zip(self._free, contact, strict=True))
+        )
+
     def relax(self, segment: int) -> None:
         """A segment nothing drives rests where it is: its free angle becomes its actual angle."""
         free = list(self._free)

@@ -226,6 +226,20 @@ BAUD_RATE_CODES: Final[Mapping[int, int]] = {
     0x09: 230400,
     0x0A: 460800,
 }
+#: The same table the other way round: baud rate -> register code.
+BAUD_RATES: Final[Mapping[int, int]] = {baud: code for code, baud in BAUD_RATE_CODES.items()}
+#: A flash write keeps the servo busy (deaf to every packet) for about this long (PROTOCOL.md).
+FLASH_WRITE_S: Final = 1.0
+
+
+def baud_rate_code(baud: int) -> int:
+    """The baud-rate register's code (address 0x06) for ``baud``; ProtocolError if Futaba's
+    servos have no such rate."""
+    try:
+        return BAUD_RATES[baud]
+    except KeyError:
+        rates = ", ".join(str(b) for b in sorted(BAUD_RATES))
+        raise ProtocolError(f"{baud} baud is not a Futaba servo rate (one of {rates})") from None
 
 
 def return_delay_s(code: int) -> float:
@@ -421,6 +435,14 @@ def read_registers(servo_id: int, first: str, last: str | None = None) -> bytes:
     if end <= start:
         raise ProtocolError(f"register {last} comes before {first}")
     return read_memory(servo_id, start, end - start)
+
+
+def ack_request(servo_id: int) -> bytes:
+    """Futaba's ACK request, the ping: Flags 0x01, Adr 0xFF, Len 0, Cnt 0; a servo that hears
+    it answers the bare byte 0x07 (NACK 0x08: it refused). One servo only: nobody answers a
+    broadcast."""
+    _check_servo_id(servo_id)
+    return CommandPacket(servo_id, int(ReplySelect.ACK), 0xFF, 0, 0).encode()
 
 
 def special(servo_id: int, flag: CommandFlag) -> bytes:

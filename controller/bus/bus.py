@@ -17,6 +17,11 @@ A control cycle (:meth:`Bus.cycle`) is one long packet with every goal position 
 read per servo, per a :class:`ReadPlan`: the whole present block (Flags 0x09) or just the registers
 the loop needs (Flags 0x0F, one contiguous span).
 
+Commissioning stands on a few more: :meth:`Bus.ping` (Futaba's ACK request, no retry unless
+asked: a missing servo costs one computed timeout), :meth:`Bus.read_rom` and
+:meth:`Bus.read_registers` (decoded by register name), and :meth:`Bus.set_baud` (the host's end
+of the line moved to another rate through the transport; every computed timeout follows).
+
 The parts: a request is encoded once, with the answer it asks for (:mod:`controller.bus.requests`;
 a read plan holds one per servo); the judging of the bytes that come back is a pure, sans-IO
 :class:`~controller.bus.exchange.Exchange`, one per attempt; this module owns the line (the lock,
@@ -31,7 +36,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Final
 
 import structlog
@@ -48,7 +53,7 @@ from controller.bus.exchange import (
     Reply,
 )
 from controller.bus.requests import Expect, Request
-from controller.bus.transport import Transport
+from controller.bus.transport import BaudSettable, Transport
 from wormcore import protocol as proto
 from wormcore.errors import BusLostError, ProtocolError, TransportError
 
@@ -260,6 +265,7 @@ class Bus:
         self.per_servo: dict[int, LineCounters] = {}
         self._lock = asyncio.Lock()
         self._line_free_at = 0.0  # loop time at which the bytes already written are out
+        self._baud_moved = False  # set_baud has moved the line: a reopened port follows it
         self._last_warning: dict[tuple[int, str], float] = {}
         self._suppressed: dict[tuple[int, str], int] = {}
 
@@ -368,6 +374,18 @@ class Bus:
             raise
         except (TransportError, OSError) as exc:
             raise BusLostError(f"cannot reopen {self.transport.name}: {exc}") from exc
+        if self._baud_moved and transport.baud != self._config.baud:
+            # the line was moved by set_baud; the opener knows only the configured rate
+            try:
+                if not isinstance(transport, BaudSettable):
+                    raise TransportError("its transport cannot change its baud rate")
+                transport.set_baud(self._config.baud)
+            except (TransportError, OSError) as exc:
+                with contextlib.suppress(Exception):
+                    transport.close()
+                raise BusLostError(
+                    f"cannot reopen {self.transport.name} at {self._config.baud} baud: {exc}"
+                ) from exc
         with contextlib.suppress(Exception):
             self.transport.close()
         self.transport = transport
@@ -420,24 +438,29 @@ class Bus:
         if sc is not None:
             sc.tx_bytes += len(packet)
 
-    async def transact(self, request: bytes | Request, retries: int | None = None) -> Transaction:
+    async def transact(
+        self, request: bytes | Request, retries: int | None = None, *, warn: bool = True
+    ) -> Transaction:
         """Send ``request`` and wait for its reply (or ACK), retrying up to the configured bound
         (or ``retries``, for a read that must not take long, such as probing a dead servo).
 
         ``request`` is best a :class:`Request` (a read plan's, or one from
         :mod:`controller.bus.requests`): bytes are decoded first to learn what they ask for.
         Never raises for anything a servo or the line did (see :class:`Transaction`), only
-        :class:`BusLostError` when the port itself fails.
+        :class:`BusLostError` when the port itself fails. ``warn=False``: a failure is counted
+        but not logged (a ping of an ID nobody may hold: silence is its answer).
         """
         self._refuse_if_lost()
         try:
-            return await self._transact(request, retries)
+            return await self._transact(request, retries, warn)
         except BusLostError:
             raise
         except (TransportError, OSError) as exc:  # pyserial's SerialException is an OSError
             raise self._lose(exc) from exc
 
-    async def _transact(self, request: bytes | Request, retries: int | None) -> Transaction:
+    async def _transact(
+        self, request: bytes | Request, retries: int | None, warn: bool = True
+    ) -> Transaction:
         if not isinstance(request, Request):
             request = requests.from_packet(request)
         servo_id = request.servo_id
@@ -475,7 +498,8 @@ class Bus:
         counters.failures += 1
         sc.failures += 1
         error = event.outcome.error or "timeout"
-        self._warn(servo_id, error, event.message)
+        if warn:
+            self._warn(servo_id, error, event.message)
         return Transaction(servo_id, event.outcome, None, attempts, event.message)
 
     async def _attempt(self, request: Request, sc: LineCounters) -> Reply | Failure:
@@ -514,6 +538,77 @@ class Bus:
             self._line_free_at = max(self._line_free_at, loop.time())
         assert not isinstance(event, NeedMore)
         return event
+
+    @property
+    def baud_settable(self) -> bool:
+        """True when the transport can change its baud rate while open (:meth:`set_baud`)."""
+        return isinstance(self.transport, BaudSettable)
+
+    async def set_baud(self, baud: int) -> None:
+        """Move the host's end of the line to ``baud``: once the bytes already written have left
+        at the old rate (their wire time, and the timeout margin for the adapter's latency: a
+        packet still in a USB adapter's buffer would go out garbled at the new rate), the port
+        is reconfigured (through the transport) and every computed timeout follows the new rate
+        (:attr:`config` ``.baud``). The servos are not told: that
+        is a write of their baud-rate register, a flash and a reboot (commissioning's
+        ``change_baud``). A port reopened after a loss is set to this rate too.
+
+        ValueError for a rate that is not positive; :class:`TransportError` (the bus stays up)
+        when the transport cannot change its rate at all; :class:`BusLostError` when the port
+        fails doing it.
+        """
+        config = replace(self._config, baud=baud)
+        transport = self.transport
+        if not isinstance(transport, BaudSettable):
+            raise TransportError(f"the transport of {transport.name} cannot change its baud rate")
+        with self._on_the_line():
+            async with self._lock:
+                loop = asyncio.get_running_loop()
+                wait_s = self._line_free_at + self._config.timeout_margin_s - loop.time()
+                if self._line_free_at and wait_s > 0.0:
+                    await asyncio.sleep(wait_s)
+                transport.set_baud(baud)
+                transport.discard_input()
+                self.config = config
+                self._baud_moved = True
+                self._line_free_at = 0.0
+        log.info("bus_baud_changed", port=transport.name, baud=baud)
+
+    # ----------------------------------------------------------------------------- servos
+
+    async def ping(self, servo_id: int, retries: int = 0) -> bool:
+        """True if ``servo_id`` answers Futaba's ACK request with 0x07 within the computed
+        timeout (a NACK, a garbled byte or silence: False). No retry unless asked: a missing
+        servo costs one timeout (a scan of 127 IDs relies on it). Counted, never logged."""
+        result = await self.transact(requests.ack_request(servo_id), retries=retries, warn=False)
+        return result.ok
+
+    async def read_rom(self, servo_id: int, retries: int | None = None) -> dict[str, float] | None:
+        """The ROM area (addresses 0..29, Flags 0x03) of ``servo_id`` decoded by register name
+        (model number, firmware, ID, reverse, baud code, return delay, angle limits, temperature
+        limit, compliance, punch), or None if no good reply came."""
+        result = await self.transact(
+            requests.read_block(servo_id, proto.ReplySelect.ROM), retries=retries
+        )
+        return result.values if result.ok else None
+
+    async def read_registers(
+        self, servo_id: int, first: str, last: str | None = None, retries: int | None = None
+    ) -> dict[str, float] | None:
+        """Registers ``first`` .. ``last`` (inclusive; one address-specified read of the span)
+        decoded by name, or None if no good reply came."""
+        for name in (first, last or first):
+            if name not in proto.REGISTER:
+                known = ", ".join(proto.REGISTER)
+                raise ProtocolError(f"unknown register {name!r}; known: {known}")
+        start = proto.REGISTER[first].address
+        end = proto.REGISTER[last or first].end
+        if end <= start:
+            raise ProtocolError(f"register {last} comes before {first}")
+        result = await self.transact(
+            requests.read_memory(servo_id, start, end - start), retries=retries
+        )
+        return result.values if result.ok else None
 
     # ----------------------------------------------------------------------------- the cycle
 

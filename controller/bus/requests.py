@@ -104,6 +104,11 @@ def write_register(
     return _short(packet, servo_id, int(reply), reg.address, reg.size)
 
 
+def ack_request(servo_id: int) -> Request:
+    """Futaba's ACK request, the ping: answered by the bare byte 0x07 (NACK 0x08: a refusal)."""
+    return _short(proto.ack_request(servo_id), servo_id, int(proto.ReplySelect.ACK), 0xFF, 0)
+
+
 def special(servo_id: int, flag: proto.CommandFlag) -> Request:
     """Flash write or reboot (no reply)."""
     return _short(proto.special(servo_id, flag), servo_id, int(flag), 0xFF, 0)

@@ -8,7 +8,8 @@ that a transport backend opens for its URL scheme (``controller.bus.backends``: 
 cost the loop nothing while the line is quiet. A port without a file descriptor falls back to
 reads in a worker thread with a short poll, so even then nothing blocks the loop. Every failure
 of the port is a :class:`~wormcore.errors.TransportError`. Bytes only: framing, timeouts and
-retries are the bus's.
+retries are the bus's. :meth:`SerialTransport.set_baud` changes the open port's rate (the
+:class:`BaudSettable` seam: commissioning moves a whole line to another baud rate).
 
 Linux extras that a real adapter wants and a pty or some USB adapters refuse (they answer
 ENOTTY or EINVAL): kernel RS485 mode (the driver toggles the transmitter) and ``low_latency``
@@ -57,6 +58,15 @@ class Transport(Protocol):
 
     def close(self) -> None:
         """Release the port. Idempotent."""
+
+
+@runtime_checkable
+class BaudSettable(Protocol):
+    """A transport whose line speed can change while it is open (commissioning moves a line)."""
+
+    def set_baud(self, baud: int) -> None:
+        """Reconfigure the open port to ``baud`` (and ``self.baud`` with it); TransportError if
+        the port refuses."""
 
 
 @dataclass(frozen=True)
@@ -299,6 +309,16 @@ class SerialTransport:
         except (serial.SerialException, OSError, termios.error) as exc:  # tcflush: termios.error
             raise TransportError(f"flush of {self.name} failed: {exc}") from exc
         return dropped
+
+    def set_baud(self, baud: int) -> None:
+        """Reconfigure the open port to ``baud`` (termios on a tty; the ``sim://`` handler tells
+        its robot). The caller makes sure nothing is still going out at the old rate."""
+        self._check_open()
+        try:
+            self._port.baudrate = baud
+        except (serial.SerialException, ValueError, OSError, termios.error) as exc:
+            raise TransportError(f"cannot set {self.name} to {baud} baud: {exc}") from exc
+        self.baud = int(self._port.baudrate)
 
     def _check_open(self) -> None:
         if self._closed:

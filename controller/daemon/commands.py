@@ -19,12 +19,18 @@ Every error is a :class:`~wormcore.wire.CommandError` with a :class:`~wormcore.w
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any, Protocol
 
 import structlog
 
+from controller.daemon.commissioning import (
+    COMMISSIONING_COMMANDS,
+    NEEDS_COMMISSIONING,
+    Commissioning,
+)
 from controller.daemon.config import GaitConfig, RelearnConfig
 from controller.daemon.faults import StepFaults
 from controller.daemon.latch import EstopLatch
@@ -58,14 +64,15 @@ COMMANDS = (
     "learn",
     "fault",
     "health",
+    *COMMISSIONING_COMMANDS,
 )
 #: Commands that need the servos: refused while the bus is lost (estop is remembered).
-BUS_COMMANDS = ("walk", "relax", "estop", "health")
+BUS_COMMANDS = ("walk", "relax", "estop", "health", *NEEDS_COMMISSIONING, "commission")
 #: Commands that only read or arrange (a step fault waits for its step): they leave a held
 #: lockstep clock standing.
-CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm"})
+CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm", "profile"})
 #: Commands refused while the estop is latched (``estopped``, until ``arm``).
-LATCHED_REFUSED = frozenset({"walk", "relax", "learn", "health"})
+LATCHED_REFUSED = frozenset({"walk", "relax", "learn", "health", "calibrate", "selftest"})
 #: (command, action) of LATCHED_REFUSED that are allowed while latched: they only make it safer.
 LATCHED_ALLOWED = frozenset({("learn", "cancel")})
 #: The actions of ``learn`` (``start`` when none is given).
@@ -158,6 +165,7 @@ class CommandHandlers:
         self,
         robot: Robot,
         *,
+        commissioning: Commissioning,
         link: BusLink,
         relearn: RelearnSupervisor,
         faults: StepFaults,
@@ -170,6 +178,7 @@ class CommandHandlers:
         """``servo_map``: which servos make each segment; ``release_clock()``: a command that
         moves the robot lets a held lockstep clock run."""
         self._robot = robot
+        self._commissioning = commissioning
         self._link = link
         self._relearn = relearn
         self._faults = faults
@@ -191,6 +200,8 @@ class CommandHandlers:
             "fault": self.fault,
             "health": self.health,
         }
+        for name in COMMISSIONING_COMMANDS:
+            self._handlers[name] = functools.partial(commissioning.handle, name)
 
     async def handle(self, cmd: str, args: Args) -> Any:
         handler = self._handlers.get(cmd)
@@ -211,6 +222,13 @@ class CommandHandlers:
             return await handler(args)
         except BusLostError as exc:  # the port failed under the command; the loop reacts next
             raise self._bus_refusal(cmd) from exc
+
+    def _refuse_commissioning(self, cmd: str) -> None:
+        if self._robot.state is State.COMMISSIONING:
+            raise CommandError(
+                ErrorCode.REFUSED,
+                f"{cmd} is refused while commissioning: `wormctl commission --done` first",
+            )
 
     def _bus_refusal(self, cmd: str) -> CommandError:
         """The refusal of a command that needs the servos while the bus is lost; an estop is
@@ -240,6 +258,7 @@ class CommandHandlers:
     async def walk(self, args: Args) -> dict[str, Any]:
         check_args(args, {"gait": (str,), "steps": (int,)})
         robot, gaits = self._robot, self._relearn.gaits
+        self._refuse_commissioning("walk")
         if robot.state is State.IMMOBILE:
             raise CommandError(ErrorCode.REFUSED, f"the robot is immobile: {robot.reason}")
         if robot.state is State.RELEARNING:
@@ -305,6 +324,7 @@ class CommandHandlers:
 
     async def relax(self, args: Args) -> dict[str, Any]:
         check_args(args, {})
+        self._refuse_commissioning("relax")
         await self._robot.relax()
         return {
             "state": self._robot.state.value,
@@ -340,6 +360,8 @@ class CommandHandlers:
                 ErrorCode.BAD_ARGS,
                 f"action must be 'start' (the default) or 'cancel', got {args.get('action')!r}",
             )
+        if action == "start":
+            self._refuse_commissioning("learn")
         if action == "cancel":
             return await self.learn_cancel(args)
         if self._relearn.learning:

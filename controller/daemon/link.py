@@ -73,6 +73,8 @@ class BusLink:
         self.reconnect_attempts = 0  # during the current loss
         self.reconnect_error: str | None = None  # why the last attempt failed
         self._silent_cycles = 0  # cycles in a row in which no servo answered
+        #: Why the line is silent, as the line self-check at start found (None: not known).
+        self.diagnosis: str | None = None
         self._next_reconnect_s = 0.0
         self._reopening: asyncio.Task[None] | None = None
         self._estop_pending = False  # an estop while lost: torque off once the bus is back
@@ -89,8 +91,10 @@ class BusLink:
     # ------------------------------------------------------------------------- the line
 
     def line_answered(self) -> None:
-        """A cycle in which a servo answered: the line is alive."""
+        """A cycle in which a servo answered: the line is alive (and the start's diagnosis of
+        a silent line is over)."""
         self._silent_cycles = 0
+        self.diagnosis = None
 
     def line_silent(self) -> None:
         """A cycle in which no servo answered (the caller discards its reads); after
@@ -99,10 +103,10 @@ class BusLink:
         cycles = self.silent_limit
         if self._silent_cycles >= cycles:
             self._silent_cycles = 0
-            raise BusLostError(
-                f"no servo has answered for {cycles} cycles: the line is cut past the adapter, "
-                "or the servos have no power"
+            why = self.diagnosis or (
+                "the line is cut past the adapter, or the servos have no power"
             )
+            raise BusLostError(f"no servo has answered for {cycles} cycles: {why}")
 
     def lose(self, exc: BusLostError, now_s: float) -> None:
         """The port failed: the host holds, the loss is reported once, the port is reopened

@@ -12,7 +12,10 @@ only one and its config is sound:
    (``controller.bus.backends``; ``sim://``: the in-process simulated robot, which the simulator
    builds from the ``robot`` and ``sim`` sections of the config), and the fault injector of the
    simulator if there is one (the backend's, or a separate simulator's ``sim.control_socket``);
-5. the runtime (``controller.daemon.runtime``): torque on, every servo read, then the control loop;
+5. the line self-check (``controller.daemon.linecheck``): the adapter's echo, which servos
+   answer (and, if none, why: another baud rate, no power, noise), and the measured cycle, which
+   sets the period (an explicit ``loop.period_s`` without headroom: exit status 2);
+6. the runtime (``controller.daemon.runtime``): torque on, every servo read, then the control loop;
    READY=1 to systemd once the loop has run its first cycle. An estop latch file in the runtime
    directory (the socket's, ``estop``; see ``controller.daemon.latch``): torque off instead,
    state ``estop`` until ``wormctl arm``.
@@ -53,6 +56,8 @@ from controller.bus.bus import Bus
 from controller.bus.transport import Opener, SerialOptions, SerialTransport
 from controller.daemon.config import Config, backend_context, load_config, with_overrides
 from controller.daemon.latch import EstopLatch, latch_path
+from controller.daemon.linecheck import apply as apply_line_check
+from controller.daemon.linecheck import check_line
 from controller.daemon.logs import configure_logging
 from controller.daemon.paths import default_socket_path
 from controller.daemon.runtime import Runtime
@@ -144,9 +149,13 @@ async def run(config: Config, notifier: Notifier | None = None) -> int:
             config.bus.bus_config(),
             reopen=lambda: SerialTransport.open(port, options, opener),  # after a loss, in a thread
         )
+        line = await check_line(bus, config)
+        config = apply_line_check(line, config)  # the period measured, the echo as found
+        log.info("line_check", **line.as_dict())
         runtime = Runtime(
             config,
             bus,
+            line_check=line,
             notifier=notifier,
             publish=server.publish,
             injector=injector,

@@ -54,10 +54,12 @@ import structlog
 from controller.bus.backends import FaultInjector
 from controller.bus.bus import Bus
 from controller.daemon.commands import COMMANDS, CommandHandlers
+from controller.daemon.commissioning import Commissioning
 from controller.daemon.config import Config, control_period_s, cycle_wire_time_s, health_read_fields
 from controller.daemon.faults import StepFaults
 from controller.daemon.latch import EstopLatch
 from controller.daemon.learn import LearnJob, gait_name
+from controller.daemon.linecheck import LineCheck
 from controller.daemon.link import BusLink
 from controller.daemon.paths import default_state_dir
 from controller.daemon.relearn import RelearnSupervisor, relearned
@@ -68,6 +70,7 @@ from controller.daemon.state import LOGGER, REST_DEG, BoundedLog, Snapshot, Stat
 from controller.robot.health import Failure, HealthMonitor
 from controller.robot.odometry import Odometer
 from controller.robot.power import PowerError, PowerReport, safe_torque_on, write_angle_limits
+from controller.robot.profile import LineInfo, Profile, ProfileError, load_profile
 from controller.robot.segments import RobotConfig, ServoMap, make_segments
 from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
 from wormcore import protocol as proto
@@ -76,6 +79,7 @@ from wormcore.gaits import Gait
 from wormcore.kinematics import contact_angle_deg
 from wormcore.layout import MIN_WORKING_SEGMENTS
 from wormcore.params import RobotParams
+from wormcore.wire import CommandError, ErrorCode
 
 __all__ = ["COMMANDS", "LoopStats", "Runtime", "State", "model_params", "servo_map_of"]
 
@@ -116,6 +120,11 @@ def servo_map_of(robot: RobotConfig) -> ServoMap:
     )
 
 
+async def _yield(_s: float) -> None:
+    """A commissioning procedure's wait in lockstep: the goal packets are the clock."""
+    await asyncio.sleep(0)
+
+
 class Runtime:
     """Owns the robot through the bus; ``handle`` serves the socket commands."""
 
@@ -131,13 +140,18 @@ class Runtime:
         injector: FaultInjector | None = None,
         gaits: Mapping[str, Gait] | None = None,
         latch: EstopLatch | None = None,
+        line_check: LineCheck | None = None,
     ) -> None:
         """``latch``: the estop latch (``wormd`` gives it its file in the runtime directory;
-        None: one in memory only)."""
+        None: one in memory only); ``line_check``: what the line self-check at start found
+        (``status`` shows it; its diagnosis is a silent line's reason)."""
         self.config = config
         self.bus = bus
         self.notifier = notifier
         params = model_params(config)
+        #: the config's servos, signs and limits (the commissioning procedures' starting point)
+        self.config_map = servo_map_of(config.robot)
+        #: the servos as the loop drives them: the profile's calibration, once there is one
         self.servo_map = servo_map = servo_map_of(config.robot)
         self.n_segments = n = servo_map.n_segments
         grip = config.grip
@@ -192,6 +206,9 @@ class Runtime:
             period_s=self.period_s,
         )
         self.link = BusLink(bus, config.bus, config.health.dead_missed_cycles, self, notifier)
+        self.line_check = line_check
+        if line_check is not None:
+            self.link.diagnosis = line_check.diagnosis
         self.faults = StepFaults(injector)
         self.latch = latch if latch is not None else EstopLatch(None)
         # held around every torque-on write, which re-checks the latch inside it: an estop (which
@@ -212,8 +229,22 @@ class Runtime:
             notifier=notifier,
             publish=publish,
         )
+        self.commissioning = Commissioning(
+            self,
+            bus,
+            self.config_map,
+            state_dir=state_dir,
+            latch=self.latch,
+            period_s=self.period_s,
+            line=self._line_info,
+            sleep=_yield if self.lockstep else asyncio.sleep,
+        )
+        self.profile: Profile | None = None
+        self.profile_problem: str | None = None  # why there is no usable profile
+        self._load_profile()
         self.commands = CommandHandlers(
             self,
+            commissioning=self.commissioning,
             link=self.link,
             relearn=self.relearn,
             faults=self.faults,
@@ -254,6 +285,58 @@ class Runtime:
         # robot (so a run's first walk lands on the same cycle however fast the machine is)
         self._clock_released = asyncio.Event()
 
+    # ------------------------------------------------------------------------- the profile
+
+    def _line_info(self) -> LineInfo:
+        check = self.line_check
+        return LineInfo(
+            port=self.config.bus.port,
+            baud=self.bus.config.baud,
+            echo=self.bus.config.echo,
+            transaction_s=None if check is None else check.transaction_s,
+        )
+
+    def _load_profile(self) -> None:
+        """Read ``<state_dir>/profile.yaml`` and drive the servos by it: its signs and offsets,
+        its grip currents. A missing or unusable one is reported (and ``walk`` on a real port
+        refused), never fatal: the config's calibration stays."""
+        path = self.commissioning.profile_file
+        try:
+            profile = load_profile(path, self.config_map.ids)
+        except ProfileError as exc:
+            self.profile, self.profile_problem = None, str(exc)
+            if path.exists():
+                log.error("profile_unusable", path=str(path), error=str(exc))
+            return
+        self.profile = profile
+        self.profile_problem = (
+            None
+            if profile.press_calibrated
+            else f"the profile at {path} has no press "
+            "calibration: run `wormctl commission` then `wormctl calibrate press`"
+        )
+        if profile.zero_calibrated:
+            self.servo_map.recalibrate(profile.signs, profile.offsets_deg)
+        if profile.press_calibrated:
+            for k, segment in enumerate(self.segments):
+                segment.grip.threshold_ma = profile.grip_threshold_ma(k)
+                segment.grip.release_ma = profile.release_ma(k)
+        log.info(
+            "profile",
+            path=str(path),
+            created_at=profile.created_at,
+            zero=profile.zero_calibrated,
+            press=profile.press_calibrated,
+        )
+
+    def refuse_without_profile(self, cmd: str) -> None:
+        """On a real port (not the in-process simulator, nor a simulator's pty) ``cmd`` needs a
+        valid, press-calibrated profile."""
+        simulated = self.config.bus.is_sim or self.config.sim.control_socket is not None
+        if simulated or self.profile_problem is None:
+            return
+        raise CommandError(ErrorCode.REFUSED, f"{cmd} refused: {self.profile_problem}")
+
     # ------------------------------------------------------------------------- lifecycle
 
     async def start(self) -> None:
@@ -290,7 +373,10 @@ class Runtime:
         async with self._torque_lock:
             if self.latch.latched:
                 torque = proto.TorqueMode.OFF
-            await write_angle_limits(self.bus, self.servo_map)
+            if self.profile is not None and self.profile.zero_calibrated:
+                # from the measured offsets only: the config's may be "TO BE MEASURED", and a
+                # shaft outside limits made from them could not be taken over at all
+                await write_angle_limits(self.bus, self.servo_map)
             if driven:
                 if torque is proto.TorqueMode.OFF:
                     await self.bus.write_register(driven, "torque_enable", int(torque))
@@ -463,8 +549,10 @@ class Runtime:
         while not self._stopping.is_set():
             if lockstep:
                 # no waiting for the wall clock: time is the cycle count (a relearning run
-                # holds the robot for LOCKSTEP_LEARN_S of it, see RelearnSupervisor)
-                await asyncio.sleep(0)
+                # holds the robot for LOCKSTEP_LEARN_S of it, see RelearnSupervisor); while
+                # commissioning the procedures' goal packets are the clock: the loop idles
+                idle = self.state is State.COMMISSIONING
+                await asyncio.sleep(period if idle else 0)
                 if self._stopping.is_set():
                     break
                 next_s = loop.time()
@@ -538,6 +626,8 @@ class Runtime:
             self.link.lose(exc, now_s)
 
     async def _cycle(self, now_s: float) -> None:
+        if self.state is State.COMMISSIONING:
+            return  # the line belongs to the commissioning job: the loop sends nothing
         if self.torque_on and self.goal_angles is not None:
             goals = self._goals(self.goal_angles)
             if goals:
@@ -808,6 +898,7 @@ class Runtime:
 
     async def walk(self, name: str, gait: Gait, steps: int | None) -> None:
         self.latch.check("walk")
+        self.refuse_without_profile("walk")
         if not self.torque_on:
             await self._torque_on("walk")
         if self.state is not State.WALKING or name != self.gait_name:
@@ -826,6 +917,7 @@ class Runtime:
     async def walk_after_relearning(self, steps: int | None) -> None:
         """Segments failed while standing: learn a gait for the ones that work, then walk."""
         self.latch.check("walk")
+        self.refuse_without_profile("walk")
         if not self.torque_on:
             await self._torque_on("walk")
         self._resume_walking = True
@@ -851,12 +943,39 @@ class Runtime:
         self._relaxing = False
         self._stop_after_step = False
         await self._torque_off()
+        if await self.commissioning.cancel():
+            log.warning("commissioning_job_cancelled", by="estop")
         log.warning(
             "estop",
             servos=len(self.servo_map.all_ids),
             done="torque off on every servo; latched until wormctl arm",
             latch_file=str(self.latch.path) if self.latch.persisted else None,
         )
+
+    async def enter_commissioning(self) -> None:
+        """The line goes to the commissioning jobs: walking stops at once (the segments stay
+        where they are, torque as it is), and the loop sends nothing until commissioning ends."""
+        if self.goal_angles is not None and self.torque_on:
+            self._stand_still()
+        self.executor.done = True
+        self._relaxing = False
+        self._stop_after_step = False
+        self.state = State.COMMISSIONING
+        self.reason = None
+
+    async def leave_commissioning(self) -> None:
+        """Commissioning is done: drive the servos by the profile as it is now, forget the
+        verdicts judged through the calibration as it was (a failed servo shows again within
+        cycles, by its evidence), take every servo over again (safe torque-on) and stand idle
+        (``immobile`` if fewer than three segments work)."""
+        self._load_profile()
+        cleared = self.health.clear()
+        if cleared:
+            log.warning("failures_cleared", segments=cleared, why="commissioning done")
+        self._set_working()
+        await self._take_over(proto.TorqueMode.ON)  # still commissioning: the loop sends nothing
+        few = len(self.working) < MIN_WORKING_SEGMENTS
+        self.state = State.IMMOBILE if few else State.IDLE
 
     def estop_while_lost(self) -> None:
         self.latch.set("estop command while the bus was lost")
@@ -907,11 +1026,11 @@ class Runtime:
                 torque = proto.TorqueMode.ON if self.torque_on else proto.TorqueMode.OFF
                 if self.latch.latched:
                     torque = proto.TorqueMode.OFF
-                await self.bus.write_register(
-                    [sid for k in cleared for sid in self.servo_map.ids[k]],
-                    "torque_enable",
-                    int(torque),
-                )
+                ids = [sid for k in cleared for sid in self.servo_map.ids[k]]
+                if torque is proto.TorqueMode.ON:
+                    await self._power_up(ids, torque)
+                else:
+                    await self.bus.write_register(ids, "torque_enable", int(torque))
                 if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
                     await self._torque_off()
             self._set_working()
@@ -949,7 +1068,10 @@ class Runtime:
         )
 
     def status(self) -> dict[str, Any]:
-        return self.report.status(self.snapshot())
+        status = self.report.status(self.snapshot())
+        status["commissioning"] = self.commissioning.as_dict()
+        status["line"] = None if self.line_check is None else self.line_check.as_dict()
+        return status
 
     def telemetry(self) -> dict[str, Any]:
         return self.report.telemetry(self.snapshot())

@@ -100,7 +100,7 @@ ESTOP: Final = "estop"
 #: How long a client over a limit has to send its first line (an estop is carried out).
 BUSY_READ_S: Final = 1.0
 #: What an observer may send (in the order refusals list them); an outsider only ``estop``.
-OBSERVER_COMMANDS: Final = (ESTOP, "status", WATCH, "gaits")
+OBSERVER_COMMANDS: Final = (ESTOP, "status", WATCH, "gaits", "profile")
 #: How long looking up a client's groups may take before the command counts as an outsider's.
 ROLE_LOOKUP_TIMEOUT_S: Final = 2.0
 #: The code of a command refused for the client's role. ``wormcore.wire.ErrorCode`` has no code

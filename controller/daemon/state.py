@@ -43,6 +43,7 @@ class State(enum.StrEnum):
     RELEARNING = "relearning"
     IMMOBILE = "immobile"
     ESTOP = "estop"
+    COMMISSIONING = "commissioning"  # the line belongs to a commissioning job: no gait runs
 
 
 @dataclass(frozen=True)

@@ -320,6 +320,30 @@ class ServoMap:
         offsets_by_id = {sid: float(offsets.get(sid, 0.0)) for sid in signs}
         return cls(segments, signs, offsets_by_id, limits_deg)
 
+    def recalibrate(self, signs: Mapping[int, int], offsets_deg: Mapping[int, float]) -> None:
+        """Take new signs and offsets (a calibration profile's), in place.
+
+        The map is shared by everything that turns positions into angles and back (the
+        segments, health, the read schedule, the goals), so a calibration must reach all of them
+        at once: the daemon calls this between cycles, at the end of commissioning, and it is the
+        one change a map ever sees."""
+        ids = self.all_ids
+        missing = [sid for sid in ids if sid not in signs or sid not in offsets_deg]
+        if missing:
+            raise ValueError(f"a calibration needs every servo of the map; missing {missing}")
+        new_signs = {sid: int(signs[sid]) for sid in ids}
+        for sid, sign in new_signs.items():
+            if sign not in (1, -1):
+                raise ValueError(f"servo {sid} needs a sign of +1 or -1, got {sign}")
+        new_offsets = {sid: float(offsets_deg[sid]) for sid in ids}
+        object.__setattr__(self, "signs", new_signs)
+        object.__setattr__(self, "offsets_deg", new_offsets)
+        object.__setattr__(
+            self,
+            "calibration",
+            {sid: JointCalibration(new_signs[sid], new_offsets[sid]) for sid in ids},
+        )
+
     @property
     def n_segments(self) -> int:
         return len(self.ids)

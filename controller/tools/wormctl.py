@@ -36,6 +36,11 @@ accept exactly these argument names; an argument in brackets is sent only when g
     wormctl health clear [SEGMENT]        {"cmd": "health", "args": {"action": "clear",
                                                                   ["segment": int]}}
 
+The commissioning commands (``commission``, ``scan``, ``servo``, ``baud``, ``calibrate``,
+``selftest``, ``profile``), their requests, prompts and progress, and how long a job's answer
+is awaited (past ``--timeout``, while the daemon answers ``status``):
+:mod:`controller.tools.commission_cli`.
+
 ``fault``: TARGET is a servo ID, or a segment index with ``--segment``; for the whole-line kinds
 (``line_corrupt``, ``line_drop``) TARGET is the word ``line`` and neither ``servo`` nor
 ``segment`` is sent. ``--param`` passes a kind's parameter under its own name, as in the
@@ -88,6 +93,7 @@ from pathlib import Path
 from typing import Any, Final, TextIO
 
 from controller.daemon.paths import client_socket_path
+from controller.tools import commission_cli
 from wormcore.cliutil import EXIT_USAGE, OneLineParser, non_negative_int, positive_int
 from wormcore.errors import WormdError
 from wormcore.wire import MAX_LINE_BYTES
@@ -713,12 +719,15 @@ def build_parser() -> OneLineParser:
         "clear", parents=[common], help="clear failures (every segment's by default)"
     )
     unlatch.add_argument("segment", type=int, nargs="?", metavar="SEGMENT", help="segment index")
+    commission_cli.add_parsers(add, common)
     return parser
 
 
 def build_request(ns: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     """The (cmd, args) a parsed command line sends. Raises ValueError for an impossible one."""
     command: str = ns.command
+    if command in commission_cli.COMMANDS:
+        return commission_cli.build_request(ns)
     args: dict[str, Any] = {}
     if command == "walk":
         if ns.gait is not None:
@@ -843,6 +852,8 @@ def main(argv: list[str] | None = None) -> int:
     timeout_s: float = ns.timeout if ns.timeout is not None else DEFAULT_TIMEOUT_S
     if cmd == "learn" and ns.timeout is None and "budget_s" in args:
         timeout_s += args["budget_s"]  # in case the daemon answers when learning is done
+    if cmd in commission_cli.COMMANDS:
+        return commission_cli.run(ns, path, timeout_s, cmd, args)
     try:
         if cmd == "watch":
             return asyncio.run(_run_watch(path, args, ns.count, ns.json, timeout_s))

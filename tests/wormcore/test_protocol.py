@@ -73,6 +73,11 @@ COMMAND_VECTORS = [
         lambda: p.special(1, p.CommandFlag.WRITE_FLASH),
     ),
     ("servo 1: reboot", "FA AF 01 20 FF 00 00 DE", lambda: p.special(1, p.CommandFlag.REBOOT)),
+    # Futaba's ACK request (the ping), sums by hand: 01^01^FF^00^00 = FF, 05^01^FF = FB,
+    # 7F^01^FF = 81.
+    ("servo 1: ACK request", "FA AF 01 01 FF 00 00 FF", lambda: p.ack_request(1)),
+    ("servo 5: ACK request", "FA AF 05 01 FF 00 00 FB", lambda: p.ack_request(5)),
+    ("servo 127: ACK request", "FA AF 7F 01 FF 00 00 81", lambda: p.ack_request(127)),
 ]
 
 REPLY_VECTOR = "FD DF 01 00 2A 12 01 4E FB 00 00 00 00 06 00 2D 00 E4 02 00 00 00 00 00 00 40"
@@ -120,6 +125,19 @@ def test_decoded_vectors_mean_what_protocol_md_says():
     assert flash.command_flags == p.CommandFlag.WRITE_FLASH
     assert p.expected_reply_bytes(flash) == 0
 
+    ping = p.decode_command(hexbytes("FA AF 01 01 FF 00 00 FF"))
+    assert isinstance(ping, p.CommandPacket)
+    assert (ping.servo_id, ping.reply_select, ping.address, ping.length, ping.count) == (
+        1,
+        p.ReplySelect.ACK,
+        0xFF,
+        0,
+        0,
+    )
+    assert ping.command_flags == p.CommandFlag.NONE
+    assert p.expected_reply_bytes(ping) == 1  # the bare ACK byte 07
+    assert p.reply_range(ping) is None
+
 
 def test_reply_vector_decodes_to_the_documented_values():
     packet = p.decode_reply(hexbytes(REPLY_VECTOR))
@@ -153,6 +171,9 @@ def test_memory_map_units():
     assert p.return_delay_s(0) == pytest.approx(100e-6)
     assert p.return_delay_s(4) == pytest.approx(300e-6)
     assert p.BAUD_RATE_CODES[0x07] == 115200
+    assert p.baud_rate_code(115200) == 0x07
+    assert p.baud_rate_code(460800) == 0x0A
+    assert p.baud_rate_code(9600) == 0x00
     assert p.byte_time_s(115200) == pytest.approx(86.8e-6, rel=1e-3)
 
 
@@ -184,6 +205,10 @@ def test_decode_registers_only_whole_fields():
         (lambda: p.long_write(0x1E, {1: b"\x00\x00", 2: b"\x00"}), "must all be 2 bytes"),
         (lambda: p.long_write(0x1E, {}), "at least one servo"),
         (lambda: p.special(1, p.CommandFlag.FACTORY_RESET), "not sent by wormd"),
+        (lambda: p.ack_request(0), "servo ID 0"),
+        (lambda: p.ack_request(p.BROADCAST_ID), "servo ID 255"),
+        (lambda: p.ack_request(128), "servo ID 128"),
+        (lambda: p.baud_rate_code(115201), "not a Futaba servo rate"),
     ],
 )
 def test_bad_requests_are_refused_with_a_clear_message(call, message):

@@ -59,12 +59,20 @@ def _build(data: object, source: str | None, text: str | None) -> Config:
                 f"expected a mapping of sections ({sections}) at the top level, got {show(data)}",
             )
         config: Config = load_dataclass(Config, data)
-        faults = config.sim.faults
-        if source is not None and faults is not None and not os.path.isabs(faults):
+        if source is not None:  # sim.faults and sim.world: relative to the config file
             base = os.path.dirname(os.path.abspath(source))
-            resolved = os.path.normpath(os.path.join(base, faults))
+
+            def resolved(value: str | None) -> str | None:
+                if value is None or os.path.isabs(value):
+                    return value
+                return os.path.normpath(os.path.join(base, value))
+
+            sim = config.sim
             config = dataclasses.replace(
-                config, sim=dataclasses.replace(config.sim, faults=resolved)
+                config,
+                sim=dataclasses.replace(
+                    sim, faults=resolved(sim.faults), world=resolved(sim.world)
+                ),
             )
         config = dataclasses.replace(config, source=source)
         check_config(config)

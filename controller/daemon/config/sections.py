@@ -464,10 +464,11 @@ class ModelConfig(Section):
 
 @dataclass(frozen=True)
 class SimConfig(Section):
-    """The simulator: the in-process one (``course``, ``seed``, ``wire_time``, ``faults``: used
-    only when ``bus.port`` is ``sim://...``), or the control socket of a separate one
-    (``control_socket``: a ``wormsim --pty --control PATH`` on ``bus.port``'s terminal), through
-    which the ``fault`` command injects, at a time or at a gait step (see ``sim.control``)."""
+    """The simulator: the in-process one (``course``, ``seed``, ``wire_time``, ``faults``,
+    ``world``: used only when ``bus.port`` is ``sim://...``), or the control socket of a separate
+    one (``control_socket``: a ``wormsim --pty --control PATH`` on ``bus.port``'s terminal),
+    through which the ``fault`` command injects, at a time or at a gait step (see
+    ``sim.control``)."""
 
     course: Course = field(
         default_factory=Course, metadata=spec("the simulated running course (see wormcore.params)")
@@ -481,6 +482,14 @@ class SimConfig(Section):
         default=None,
         metadata=spec(
             "a YAML fault scenario (sim.faults); a relative path is relative to the config file",
+            nonempty=True,
+        ),
+    )
+    world: str | None = field(
+        default=None,
+        metadata=spec(
+            "a YAML world (sim.world: how the simulated servos differ from the onboard model); "
+            "a relative path is relative to the config file",
             nonempty=True,
         ),
     )

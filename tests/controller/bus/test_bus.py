@@ -10,11 +10,12 @@ import asyncio
 from collections.abc import Callable
 
 import pytest
+import structlog
 
 from controller.bus import requests
 from controller.bus.bus import Bus, BusConfig, ReadOutcome, ReadPlan
 from wormcore import protocol as p
-from wormcore.errors import ProtocolError
+from wormcore.errors import ProtocolError, TransportError
 
 PRESENT = p.REPLY_BLOCKS[p.ReplySelect.PRESENT]
 
@@ -299,3 +300,144 @@ def test_bytes_and_typed_requests_go_the_same_way():
     with pytest.raises(ProtocolError, match="use transact"):
         run(bus.send(requests.read_block(2, p.ReplySelect.PRESENT)))
     assert bus.servo_counters(2).requests == 2
+
+
+# ----------------------------------------------------------------------------- ping, ROM, baud
+
+# Servo 3's ACK request, summed by hand: 03^01^FF^00^00 = FD.
+PING_3 = bytes.fromhex("FA AF 03 01 FF 00 00 FD")
+# A ROM area (0..29) written out by hand: model 0x3010, firmware 0x12, ID 5, reverse 0, baud code
+# 07 (115200), return delay 00, CW limit +120.0 deg (1200 = 04B0), CCW -120.0 (FB50), temperature
+# limit 80 C (0x0E), compliance margins 02 02, slopes 08 08, punch 0008.
+ROM_5 = bytes.fromhex(
+    "10 30 12 00 05 00 07 00 B0 04 50 FB 00 00 50 00 00 00 00 00 00 00 00 00 02 02 08 08 08 00"
+)
+
+
+class BaudLine(ScriptedLine):
+    """A scripted line whose rate can be changed while open (as a tty's)."""
+
+    def __init__(self, respond: Callable[[bytes], bytes], baud: int = 115200) -> None:
+        super().__init__(respond, baud)
+        self.baud_changes: list[tuple[float, int]] = []
+
+    def set_baud(self, baud: int) -> None:
+        self.baud_changes.append((asyncio.get_running_loop().time(), baud))
+        self.baud = baud
+
+
+def test_ping_is_the_ack_request_and_only_a_07_is_an_answer():
+    answers = {1: bytes([p.ACK_BYTE]), 2: bytes([p.NACK_BYTE]), 3: b"", 4: b"\x47"}
+    line = ScriptedLine(lambda req: answers[req[2]])
+    config = BusConfig(return_delay_s=100e-6, timeout_margin_s=0.002, retries=2)
+    bus = Bus(line, config)
+
+    async def go():
+        return [await bus.ping(i) for i in (3, 1, 2, 4)]
+
+    assert run(go()) == [False, True, False, False]
+    assert line.written[0] == PING_3
+    assert line.written[1] == bytes.fromhex("FA AF 01 01 FF 00 00 FF")
+    assert len(line.written) == 4  # no retry by default: a missing ID costs one timeout
+    # The silent ID waited the computed window: request and one ACK byte, return delay, margin.
+    waited = line.deadlines[0] - line.write_times[0]
+    expected = (8 + 1) * 10 / 115200 + 100e-6 + 0.002
+    assert expected - 1e-3 < waited <= expected + 1e-6
+    assert bus.servo_counters(2).packet_errors == 1  # the NACK: a refusal
+    assert bus.servo_counters(3).timeouts == 1
+
+
+def test_ping_retries_only_when_asked_and_never_logs_a_silence():
+    line = ScriptedLine(lambda req: b"")
+    bus = Bus(line, BusConfig(timeout_margin_s=0.0005))
+    with structlog.testing.capture_logs() as logs:
+        assert run(bus.ping(3, retries=2)) is False
+        run(bus.transact(p.read_block(4, p.ReplySelect.PRESENT), retries=0))
+    assert line.written[:3] == [PING_3] * 3
+    assert bus.servo_counters(3).timeouts == 3  # counted all the same
+    assert [(entry["event"], entry["servo"]) for entry in logs] == [
+        ("servo_transaction_failed", 4)  # the read's, not the ping's
+    ]
+
+
+def test_read_rom_decodes_the_block_by_register_name():
+    line = ScriptedLine(lambda req: p.reply(req[2], 0x00, ROM_5) if req[2] == 5 else b"")
+    bus = Bus(line, BusConfig(retries=0, timeout_margin_s=0.0005))
+    rom = run(bus.read_rom(5))
+    assert line.written[0] == bytes.fromhex("FA AF 05 03 00 00 01 07")  # 05^03^00^00^01 = 07
+    assert rom is not None
+    assert rom["model_number"] == 0x3010
+    assert rom["firmware_version"] == 0x12
+    assert (rom["servo_id"], rom["reverse"], rom["baud_rate_code"]) == (5, 0, 7)
+    assert rom["return_delay_code"] == 0
+    assert rom["cw_angle_limit"] == pytest.approx(120.0)
+    assert rom["ccw_angle_limit"] == pytest.approx(-120.0)
+    assert rom["temperature_limit"] == 80
+    assert rom["punch"] == 8
+    assert run(bus.read_rom(6)) is None
+
+
+def test_read_registers_reads_one_span_by_name():
+    line = ScriptedLine(lambda req: p.reply(req[2], 0x23, b"\x50\x01"))
+    bus = Bus(line, BusConfig(retries=0, timeout_margin_s=0.0005))
+    values = run(bus.read_registers(2, "max_torque", "torque_enable"))
+    assert line.written[0] == bytes.fromhex("FA AF 02 0F 23 02 00 2C")  # 02^0F^23^02^00 = 2C
+    assert values == {"max_torque": 80, "torque_enable": 1}
+    with pytest.raises(ProtocolError, match="unknown register 'nope'"):
+        run(bus.read_registers(2, "nope"))
+
+
+def test_set_baud_moves_the_port_and_every_computed_timeout():
+    line = BaudLine(lambda req: b"")
+    bus = Bus(line, BusConfig(baud=115200, timeout_margin_s=0.0, retries=0))
+
+    async def go():
+        await bus.ping(1)
+        await bus.set_baud(9600)
+        await bus.ping(1)
+
+    run(go())
+    assert [baud for _, baud in line.baud_changes] == [9600]
+    assert line.baud == 9600 and bus.config.baud == 9600
+    fast, slow = (d - t for d, t in zip(line.deadlines, line.write_times, strict=True))
+    assert slow == pytest.approx((8 + 1) * 10 / 9600 + 100e-6, abs=0.5e-3)
+    assert fast == pytest.approx((8 + 1) * 10 / 115200 + 100e-6, abs=0.5e-3)
+    with pytest.raises(ValueError, match="baud must be positive"):
+        run(bus.set_baud(0))
+    assert bus.config.baud == 9600
+
+
+def test_set_baud_waits_until_the_bytes_at_the_old_rate_are_out():
+    line = BaudLine(lambda req: b"", baud=9600)
+    bus = Bus(line, BusConfig(baud=9600, retries=0))
+
+    async def go():
+        await bus.write_goals(dict.fromkeys(range(1, 25), 0.0))  # 80 bytes: 83 ms at 9600
+        await bus.set_baud(460800)
+
+    run(go())
+    ((changed_at, baud),) = line.baud_changes
+    assert baud == 460800
+    assert changed_at - line.write_times[0] >= 80 * 10 / 9600 - 1e-3
+
+
+def test_set_baud_refused_by_a_transport_that_cannot_and_the_bus_stays_up():
+    bus = Bus(ScriptedLine(lambda req: b""))
+    assert not bus.baud_settable
+    with pytest.raises(TransportError, match="cannot change its baud rate"):
+        run(bus.set_baud(460800))
+    assert not bus.lost and bus.config.baud == 115200
+
+
+def test_a_reopened_port_follows_the_moved_baud():
+    first = BaudLine(lambda req: b"")
+    second = BaudLine(lambda req: b"")  # the opener knows only the configured 115200
+    bus = Bus(first, BusConfig(), reopen=lambda: second)
+
+    async def go():
+        await bus.set_baud(460800)
+        await bus.reopen()
+
+    run(go())
+    assert bus.transport is second
+    assert second.baud == 460800 and [b for _, b in second.baud_changes] == [460800]

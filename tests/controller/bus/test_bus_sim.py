@@ -278,3 +278,41 @@ def test_bus_through_a_real_tty_to_wormsim_in_its_own_process(processes):
     proc.terminate()
     proc.wait(timeout=10)
     assert proc.returncode == 0
+
+
+def test_ping_and_rom_read_through_the_simulator(sim_robot):
+    _robot, _clock, url = sim_robot
+
+    async def go():
+        bus = Bus(SerialTransport.open(url), BusConfig(retries=0, timeout_margin_s=0.002))
+        answers = {i: await bus.ping(i) for i in (1, 24, 25, 99)}
+        rom = await bus.read_rom(7)
+        torque = await bus.read_registers(7, "max_torque")
+        bus.close()
+        return answers, rom, torque
+
+    answers, rom, torque = asyncio.run(go())
+    assert answers == {1: True, 24: True, 25: False, 99: False}
+    assert rom is not None
+    assert (rom["servo_id"], rom["baud_rate_code"], rom["reverse"]) == (7, 0x07, 0)
+    assert rom["model_number"] == 0x3010  # the simulator's stand-in (RS301CR) value
+    assert rom["cw_angle_limit"] == pytest.approx(120.0)
+    assert torque == {"max_torque": 100}
+
+
+def test_set_baud_reconfigures_the_sim_port(sim_robot):
+    _robot, _clock, url = sim_robot
+
+    async def go():
+        transport = SerialTransport.open(url)
+        bus = Bus(transport)
+        assert bus.baud_settable
+        await bus.set_baud(460800)
+        rate = transport.port.baudrate
+        bus.close()
+        return bus, transport, rate
+
+    bus, transport, rate = asyncio.run(go())
+    assert rate == 460800 and transport.baud == 460800
+    assert bus.config.baud == 460800
+    assert bus.config.byte_time_s == pytest.approx(10 / 460800)

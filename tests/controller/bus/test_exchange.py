@@ -85,6 +85,26 @@ def test_requests_carry_their_packet_and_their_answer():
     assert len(read) == 8
 
 
+def test_the_ack_request_expects_one_byte_and_a_nack_is_a_refusal():
+    # Futaba's ACK request for servo 1, summed by hand: 01^01^FF^00^00 = FF.
+    ping = requests.ack_request(1)
+    assert ping.packet == bytes.fromhex("FA AF 01 01 FF 00 00 FF")
+    assert (ping.servo_id, ping.expect, ping.reply_bytes, ping.reply_range) == (
+        1,
+        Expect.ACK,
+        1,
+        None,
+    )
+    assert requests.from_packet(ping.packet) == ping
+    assert Exchange(ping).feed(b"\x07") == Reply(None, None)
+    nack = Exchange(ping).feed(b"\x08")
+    assert isinstance(nack, Failure) and nack.outcome is ReadOutcome.NACK
+    garbled = Exchange(ping).feed(b"\x47")
+    assert isinstance(garbled, Failure) and garbled.outcome is ReadOutcome.MALFORMED
+    with pytest.raises(ProtocolError, match="servo ID 255"):
+        requests.ack_request(p.BROADCAST_ID)
+
+
 def test_goal_packet_is_the_protocol_vector():
     goals = requests.goal_positions({1: 10.0, 2: 10.0, 5: 50.0})
     assert goals.packet == bytes.fromhex("FA AF 00 00 1E 03 03 01 64 00 02 64 00 05 F4 01 ED")

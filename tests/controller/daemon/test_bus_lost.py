@@ -49,6 +49,7 @@ from sim.backend import LocalFaultInjector
 from sim.faults import Fault, FaultKind
 from sim.protocol_sim import parse_url, register_robot, unregister
 from sim.robot import SimRobot
+from tests.profiles import install_sim_profile
 from wormcore import protocol as p
 from wormcore.errors import BusLostError, ConfigError, TransportError
 from wormcore.params import Course, RobotParams, ServoSpec
@@ -750,6 +751,7 @@ def test_wormd_on_a_tty_whose_far_end_dies_holds_reports_and_exits_1(short_dir, 
             """
         )
     )
+    install_sim_profile(short_dir / "state")  # a real tty: walk needs the robot's profile
     wormd = processes.wormd(
         "--config",
         str(config),

@@ -23,6 +23,7 @@ from controller.daemon.commands import (
     CommandHandlers,
     check_args,
 )
+from controller.daemon.commissioning import Commissioning
 from controller.daemon.config import Config, config_from_mapping
 from controller.daemon.faults import StepFaults
 from controller.daemon.latch import EstopLatch
@@ -33,6 +34,7 @@ from controller.daemon.report import LoopStats, Report
 from controller.daemon.runtime import model_params, servo_map_of
 from controller.daemon.state import Snapshot, State
 from controller.robot.health import HealthMonitor
+from controller.robot.profile import LineInfo
 from controller.robot.segments import make_segments
 from controller.robot.stepper import builtin_gaits
 from wormcore.errors import BusLostError
@@ -393,6 +395,15 @@ def handlers_on(
     released: list[int] = []
     handlers = CommandHandlers(
         robot,
+        commissioning=Commissioning(
+            robot,  # type: ignore[arg-type]
+            FakeBus(lost=False, lost_error=None),  # type: ignore[arg-type]
+            made["servo_map"],
+            state_dir=tmp_path,
+            latch=EstopLatch(None),
+            period_s=0.02,
+            line=lambda: LineInfo(port="sim://x", baud=115200, echo=False),
+        ),
         link=link or link_on(FakeBus(lost=False, lost_error=None), FakeHost()),
         relearn=made["relearn"],
         faults=StepFaults(None),

@@ -66,7 +66,7 @@ async def running(config, robot: SimRobot | None = None, notifier: Notifier | No
     task = asyncio.create_task(daemon.run(config, notifier or Notifier(None)))
     path = Path(config.socket.path)
     try:
-        for _ in range(200):
+        for _ in range(600):
             if task.done():
                 task.result()  # raises what stopped it
             if os.path.exists(path):  # noqa: ASYNC240 - a stat, no I/O worth a thread
@@ -74,11 +74,18 @@ async def running(config, robot: SimRobot | None = None, notifier: Notifier | No
                 if reply["ok"]:
                     break
             await asyncio.sleep(0.05)
+        else:
+            raise AssertionError(f"wormd did not answer status within 30 s on {path}")
         yield path, task
     finally:
         if not task.done():
-            os.kill(os.getpid(), signal.SIGTERM)  # the daemon's handler: a safe stop
-            assert await asyncio.wait_for(task, 10) == 0
+            if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # not installed: it would
+                task.cancel()  # kill the test process; the daemon has not started its loop
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            else:
+                os.kill(os.getpid(), signal.SIGTERM)  # the daemon's handler: a safe stop
+                assert await asyncio.wait_for(task, 10) == 0
         if robot is not None:
             unregister(name)
 

@@ -170,7 +170,9 @@ def test_a_group_that_disappeared_has_no_members(directory: Directory) -> None:
 def test_what_each_role_may_send(directory: Directory) -> None:
     roles = directory.roles()
     assert roles.allowed(Role.OPERATOR) is None
-    assert roles.allowed(Role.OBSERVER) == frozenset({"status", "watch", "gaits", "estop"})
+    assert roles.allowed(Role.OBSERVER) == frozenset(
+        {"status", "watch", "gaits", "estop", "profile"}
+    )
     assert roles.allowed(Role.OUTSIDER) == frozenset({"estop"})
 
 
@@ -180,7 +182,7 @@ def test_the_refusals_name_the_role_the_command_and_the_group_to_join(
     roles = directory.roles()
     assert roles.refusal("walk", Role.OBSERVER, peer(1002)) == (
         "uid 1002 is an observer (group 'obs'): 'walk' needs the operator group 'ops'; "
-        "estop, status, watch, gaits are allowed"
+        "estop, status, watch, gaits, profile are allowed"
     )
     assert roles.refusal("walk", Role.OUTSIDER, peer(1003)) == (
         "uid 1003 is in neither the operator group 'ops' nor the observer group 'obs': 'walk' "
@@ -322,9 +324,9 @@ def test_an_observer_may_look_and_estop_but_nothing_else(
         assert replies[cmd]["error"]["code"] == ROLE_REFUSAL_CODE
         assert replies[cmd]["error"]["message"] == (
             f"uid 1002 is an observer (group 'obs'): {cmd!r} needs the operator group 'ops'; "
-            f"estop, status, watch, gaits are allowed"
+            f"estop, status, watch, gaits, profile are allowed"
         )
-    assert daemon.calls == ["status", "estop", "gaits"]  # the refused never reach the handler
+    assert daemon.calls == ["status", "estop", "gaits", "profile"]  # the refused never reach it
     refusals = [
         entry for entry in logs if entry["event"] == "command refused for the client's role"
     ]

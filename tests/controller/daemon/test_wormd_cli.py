@@ -15,6 +15,7 @@ import pytest
 from controller.bus.transport import open_serial
 from controller.daemon import main as daemon
 from controller.tools.wormctl import request_sync, wait_for_daemon
+from tests.profiles import install_sim_profile
 
 
 @pytest.fixture
@@ -89,6 +90,7 @@ def test_wormd_drives_the_simulator_on_a_pseudo_terminal(short_dir, processes):
     _sim, tty = processes.wormsim("--pty", "--segments", "6")
     assert tty.startswith("/dev/pts/"), tty
     socket_path = short_dir / "wormd.sock"
+    install_sim_profile(short_dir / "state")  # a real tty: walk needs the robot's profile
     wormd = processes.wormd(
         "--port", tty, "--socket", str(socket_path), "--state-dir", str(short_dir / "state")
     )

@@ -34,6 +34,7 @@ from controller.tools import safestop
 from controller.tools.safestop import CLEAN_EXIT, Outcome, decide
 from controller.tools.wormctl import request_sync, wait_for_daemon
 from tests.processes import Processes
+from tests.profiles import install_sim_profile
 from wormcore import protocol as proto
 from wormcore.cliutil import VERSION
 
@@ -118,6 +119,7 @@ def start_wormd(
 ) -> tuple[subprocess.Popen[str], Path]:
     """wormd on ``tty``, answering on its socket; it and its socket."""
     socket_path = short_dir / "wormd.sock"
+    install_sim_profile(short_dir / "state")  # a real tty: walk needs the robot's profile
     args = ["--port", tty, "--socket", str(socket_path), "--state-dir", str(short_dir / "state")]
     if config is not None:
         args = ["--config", str(config), *args]
