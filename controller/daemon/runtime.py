@@ -1071,6 +1071,14 @@ class Runtime:
         status = self.report.status(self.snapshot())
         status["commissioning"] = self.commissioning.as_dict()
         status["line"] = None if self.line_check is None else self.line_check.as_dict()
+        profile = self.profile
+        status["profile"] = {
+            "path": str(self.commissioning.profile_file),
+            "created_at": None if profile is None else profile.created_at,
+            "zero_calibrated": profile is not None and profile.zero_calibrated,
+            "press_calibrated": profile is not None and profile.press_calibrated,
+            "problem": self.profile_problem,
+        }
         return status
 
     def telemetry(self) -> dict[str, Any]:

@@ -58,7 +58,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final, TextIO
 
-from controller.tools import wormctl
+from controller.tools import statusview, wormctl
 from wormcore import protocol as proto
 from wormcore.cliutil import OneLineParser
 from wormcore.errors import ProtocolError
@@ -344,7 +344,7 @@ def format_job(job: dict[str, Any]) -> str:
 
 
 def _job_of(reply: dict[str, Any]) -> Any:
-    return wormctl._get(wormctl._get(reply.get("result"), "commissioning"), "job")
+    return statusview._get(statusview._get(reply.get("result"), "commissioning"), "job")
 
 
 async def _poll_status(path: Path, timeout_s: float, progress: Progress, name: str) -> None:
@@ -492,14 +492,14 @@ def age_words(age_s: float) -> str:
 
 def format_reply(cmd: str, result: Any) -> str:
     """A commissioning command's result for a person: mostly the daemon's own text."""
-    text = wormctl._get(result, "text")
+    text = statusview._get(result, "text")
     if cmd == "commission":
-        detail = wormctl._get(result, "detail")
+        detail = statusview._get(result, "detail")
         if isinstance(detail, str) and detail:
             return " ".join(detail.split())
     if cmd == "profile":
-        age_s = wormctl._get(result, "age_s")
-        path = wormctl._get(result, "path")
+        age_s = statusview._get(result, "age_s")
+        path = statusview._get(result, "path")
         age = (
             f"measured {age_words(age_s)} ago"
             if isinstance(age_s, int | float) and math.isfinite(age_s)
@@ -509,7 +509,7 @@ def format_reply(cmd: str, result: Any) -> str:
         return f"{text}\n{tail}" if isinstance(text, str) and text else tail
     if isinstance(text, str) and text:
         return text.rstrip("\n")
-    return wormctl.format_result(result)
+    return statusview.format_result(result)
 
 
 def show(cmd: str, reply: dict[str, Any], as_json: bool) -> int:
@@ -519,7 +519,7 @@ def show(cmd: str, reply: dict[str, Any], as_json: bool) -> int:
         return wormctl.EXIT_REFUSED
     result = reply.get("result")
     wormctl._say(sys.stdout, json.dumps(reply) if as_json else format_reply(cmd, result))
-    if cmd == "selftest" and wormctl._get(result, "passed") is False:
+    if cmd == "selftest" and statusview._get(result, "passed") is False:
         wormctl._say(sys.stderr, "wormctl: the self-test failed (see its table for the reasons)")
         return wormctl.EXIT_REFUSED
     return wormctl.EXIT_OK

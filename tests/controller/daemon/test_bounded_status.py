@@ -21,7 +21,7 @@ from controller.daemon.learn import LearnJob
 from controller.daemon.relearn import RelearnSupervisor
 from controller.daemon.report import LoopStats, Report
 from controller.daemon.state import STATUS_LOG_LIMIT, BoundedLog
-from controller.tools import wormctl
+from controller.tools import statusview
 from sim.backend import parse_fault
 from tests.controller.daemon.test_collaborators import FakeBus, FakeHost, link_on, parts, snapshot
 from tests.controller.daemon.test_daemon import call, make_config, robot_on, running
@@ -200,7 +200,7 @@ def test_status_with_every_log_full_stays_one_line(
         "duration_s": 12.5,
     }
     # wormctl says what it left out, and not the counts one by one
-    text = wormctl.format_status(status)
+    text = statusview.format_status(status)
     dropped = FILL - STATUS_LOG_LIMIT
     assert (
         "older entries left out of status (the newest are shown): "
@@ -229,7 +229,7 @@ def test_empty_logs_have_zero_counts_and_wormctl_says_nothing_of_them(tmp_path: 
     status = report.status(snapshot())
     for key in LOGS:
         assert (status[key], status[f"{key}_total"], status[f"{key}_dropped"]) == ([], 0, 0)
-    assert "left out" not in wormctl.format_status(status)
+    assert "left out" not in statusview.format_status(status)
 
 
 async def test_a_waiting_step_fault_takes_effect_though_status_dropped_it(tmp_path: Path) -> None:

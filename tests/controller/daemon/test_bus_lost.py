@@ -37,9 +37,8 @@ from controller.daemon.runtime import Runtime, State
 from controller.daemon.sdnotify import Notifier
 from controller.robot.health import HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
+from controller.tools.statusview import format_event, format_status
 from controller.tools.wormctl import (
-    format_event,
-    format_status,
     request,
     request_sync,
     wait_for_daemon,

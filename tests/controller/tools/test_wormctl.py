@@ -23,7 +23,7 @@ import structlog
 
 from controller.daemon import paths
 from controller.daemon.server import ControlServer
-from controller.tools import wormctl
+from controller.tools import statusview, wormctl
 from wormcore.wire import CommandError, ErrorCode
 
 COMMANDS = ("status", "walk", "stop", "estop", "arm", "relax", "gaits", "learn", "fault")
@@ -421,7 +421,7 @@ def test_status_is_rendered_readably(
     ],
 )
 def test_status_rendering_tolerates_missing_and_unexpected_fields(status: Any) -> None:
-    text = wormctl.format_status(status)
+    text = statusview.format_status(status)
     assert "state: " in text
 
 
@@ -474,12 +474,12 @@ def test_watch_ctrl_c_is_exit_0(
 
 
 def test_format_event_tolerates_anything() -> None:
-    assert "walking" in wormctl.format_event({"event": "telemetry", "state": "walking"})
-    assert wormctl.format_event({"event": "fault", "servo": 3}) == 'fault: {"servo":3}'
-    line = wormctl.format_event({"step": 4, "gait": None, "sim": {"true_position_mm": 1.0}})
+    assert "walking" in statusview.format_event({"event": "telemetry", "state": "walking"})
+    assert statusview.format_event({"event": "fault", "servo": 3}) == 'fault: {"servo":3}'
+    line = statusview.format_event({"step": 4, "gait": None, "sim": {"true_position_mm": 1.0}})
     assert "step 4" in line
     assert "sim 1.0 mm" in line
-    wormctl.format_event({"gait": 5, "odometry_mm": None, "speed_mm_per_step": "x"})
+    statusview.format_event({"gait": 5, "odometry_mm": None, "speed_mm_per_step": "x"})
 
 
 # ---- the reusable client ---------------------------------------------------------------------
@@ -537,7 +537,7 @@ def test_health_clear_builds_its_request():
 
 
 def test_status_shows_failures_learning_and_resumes():
-    text = wormctl.format_status(
+    text = statusview.format_status(
         {
             "state": "relearning",
             "reason": "learning a gait over segments 0, 1, 3, 4, 5",
@@ -580,3 +580,28 @@ def test_status_shows_failures_learning_and_resumes():
         "26.1 mm/step, kept 29.5 (model)"
     ) in text
     assert "walked on: learned-01345 (stored) at cycle 400\n" in text + "\n"
+
+
+def test_status_shows_the_commissioning_job_the_profile_and_the_line_check() -> None:
+    status = {
+        "state": "commissioning",
+        "commissioning": {
+            "job": {"name": "scan", "fraction": 0.4, "message": "ID 53", "elapsed_s": 1.2},
+            "profile": "/x/profile.yaml",
+        },
+        "profile": {
+            "path": "/x/profile.yaml",
+            "created_at": "2026-12-18T18:00:00Z",
+            "zero_calibrated": True,
+            "press_calibrated": False,
+            "problem": "the profile has no press calibration: run `wormctl calibrate press`",
+        },
+        "line": {"diagnosis": "nothing comes back", "echo_found": True, "echo_configured": False},
+    }
+    lines = statusview.format_status(status).splitlines()
+    assert "commissioning: scan 40 %: ID 53 (1.2 s)" in lines
+    assert "profile: /x/profile.yaml, written 2026-12-18T18:00:00Z (calibrated: zero)" in lines
+    assert "profile: the profile has no press calibration: run `wormctl calibrate press`" in lines
+    assert "line: nothing comes back" in lines
+    assert "line: the adapter echoes (bus.echo is false): set bus.echo: true" in lines
+    assert not [line for line in lines if line.startswith(("profile: {", "line: {"))]

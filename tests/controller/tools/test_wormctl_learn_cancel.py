@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 import structlog
 
-from controller.tools import wormctl
+from controller.tools import statusview, wormctl
 from tests.controller.tools.test_wormctl import FULL_STATUS, FakeDaemon, one_error_line
 from wormcore.wire import CommandError, ErrorCode
 
@@ -132,10 +132,10 @@ def test_status_says_what_it_left_out_and_hides_the_counts() -> None:
         "step_faults_total": 3,
         "step_faults_dropped": 0,
     }
-    text = wormctl.format_status(status)
+    text = statusview.format_status(status)
     assert "older entries left out of status (the newest are shown): resumes 5 of 25" in text
     assert "_total" not in text and "_dropped" not in text
-    assert "left out" not in wormctl.format_status(FULL_STATUS)
+    assert "left out" not in statusview.format_status(FULL_STATUS)
     # a daemon's odd counts are no reason to fail
     odd = FULL_STATUS | {"failures_dropped": "many", "resumes_dropped": True}
-    assert "left out" not in wormctl.format_status(odd)
+    assert "left out" not in statusview.format_status(odd)
