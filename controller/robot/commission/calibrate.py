@@ -262,11 +262,7 @@ async def calibrate_zero(
             findings.extend(await _check_signs(driver, k, sign_check_deg, max_torque_pct))
         unknown = [f for f in findings if f.measured_sign is None]
         if unknown:
-            raise CommissioningError(
-                "the sign of "
-                + "; ".join(f.message for f in unknown)
-                + ": nothing was saved; fix it and run `wormctl calibrate zero` again"
-            )
+            raise CommissioningError(_unknown_signs(unknown, zeroed))
     measured = {f.servo_id: f.measured_sign for f in findings if f.measured_sign is not None}
     servos = tuple(
         ServoProfile(sid, int(measured.get(sid, servo_map.signs[sid])), offsets[sid]) for sid in ids
@@ -416,6 +412,31 @@ async def _check_alone(
             "blocked, or its sign is wrong and it pushes the links below straight: try "
             f"robot.calibration.{sid}.sign: {-sign})",
         )
+
+
+def _unknown_signs(unknown: Sequence[SignFinding], servo_map: ServoMap) -> str:
+    """The refusal of a sign check that could not tell some signs: a segment none of whose
+    servos moved is one finding (it was blocked: not straight, or against something), the
+    others servo by servo."""
+    by_segment: dict[int, list[SignFinding]] = {}
+    for finding in unknown:
+        by_segment.setdefault(finding.segment, []).append(finding)
+    parts: list[str] = []
+    for k, found in sorted(by_segment.items()):
+        still = all(abs(f.moved_deg) < 0.5 for f in found)
+        if len(found) == len(servo_map.ids[k]) and still:
+            parts.append(
+                f"segment {k}: none of its servos moved when driven alone (is the segment "
+                "blocked: not straight, pressing on something, or its links jammed?)"
+            )
+        else:
+            parts.extend(f.message for f in found)
+    return (
+        "the signs could not be told: "
+        + "; ".join(parts)
+        + ": nothing was saved; fix it and run `wormctl calibrate zero` again (the links "
+        "held straight)"
+    )
 
 
 def _measured(found: Mapping[int, SignFinding], servo_id: int) -> int | None:

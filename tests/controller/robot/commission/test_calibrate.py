@@ -273,6 +273,19 @@ async def test_zero_refuses_a_servo_whose_sign_cannot_be_told(line_factory: Any)
     assert all_off_at_full_torque(line.torque())
 
 
+async def test_zero_names_a_segment_that_cannot_open_at_all(line_factory: Any) -> None:
+    """A channel so narrow that no segment can open the check's 10 deg from straight: one line
+    per segment, not four per segment."""
+    width = 2.0 * (95.0 + 50.0 * math.sin(math.radians(0.2)))  # the wall at 0.4 deg
+    line = line_factory(params=RobotParams(n_segments=3, course=Course(wall_width_mm=width)))
+    with pytest.raises(CommissioningError) as err:
+        await line.zero()
+    message = str(err.value)
+    for k in range(3):
+        assert f"segment {k}: none of its servos moved when driven alone" in message
+    assert "cannot be told" not in message and "nothing was saved" in message
+
+
 async def test_zero_without_the_sign_check_moves_nothing(line_factory: Any) -> None:
     line = line_factory()
     before = line.robot.clock_s
