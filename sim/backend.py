@@ -22,6 +22,7 @@ that cannot be reached raises :class:`~sim.control.SimControlError` (a ``WormdEr
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
@@ -253,6 +254,8 @@ class SimBackend:
         options = context.options
         world_path = options.get("world")
         world = load_world(world_path) if world_path else World()
+        if world.servo_baud is None:  # the servos listen at the baud the config opens the line at
+            world = dataclasses.replace(world, servo_baud=context.baud)
         robot = SimRobot(
             context.world,
             servo_ids=[list(ids) for ids in context.servo_ids],

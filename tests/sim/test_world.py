@@ -521,7 +521,7 @@ def test_the_backend_builds_the_robot_in_sim_world(tmp_path: Path):
     robot = SimBackend.build_robot(Context({"world": str(path)}))
     assert robot.adapter_echo and not robot.echo
     assert robot.world.servo_world(2).current_offset_ma == 100.0
-    assert SimBackend.build_robot(Context({})).world == World()
+    assert SimBackend.build_robot(Context({})).world == World(servo_baud=115200)  # the line's
     backend = SimBackend()
     assert backend.check("sim://w", Context({"world": str(path)})) == []
     path.write_text("world:\n  servos: {12: {current_offset_ma: 100}}\n")
