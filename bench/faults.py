@@ -2,7 +2,9 @@
 
 Run from the repository root: ``.venv/bin/python bench/faults.py [--only NAME,...]``. Prints ONE
 JSON object on stdout (a line per scenario on stderr). Each scenario runs ``wormsim --pty
---lockstep`` and ``wormd`` in their own processes (``sim.scenario``); the keys:
+--lockstep`` and ``wormd`` in their own processes (``sim.scenario``), commissioned before it
+walks (scanned and self-tested, with the profile of its kind of robot, calibrated once per bench
+run: ``commissioning`` in each result, docs/harness.md); the keys:
 
 * ``detect_cycles_max``: the slowest detection of a dead, stuck or overheating servo, in control
   cycles from when the fault shows on the line: a dead one from its onset, a stuck one from the
@@ -44,6 +46,10 @@ JSON object on stdout (a line per scenario on stderr). Each scenario runs ``worm
   ``detect_*`` figures above are the worst over these runs too, and ``phase_sweep`` lists each
   scenario's latencies by offset (``cycles``, or ``steps`` for broken links and weak servos).
   Overheating is left out: it fails on the cut-out flag, the first reply that carries it;
+* ``commissioning``: over every run (the phase sweep's too), ``runs`` commissioned, in how many
+  the scan found every servo (``scan_found_all``) and the self-test passed
+  (``selftest_passed``), the scenarios a calibration run was made for (``calibrated_for``: one
+  per kind of robot) and the longest commissioning of a run (``wall_s_max``, s);
 * ``scenarios``: every per-scenario result (the phase-sweep runs only in ``phase_sweep``).
 """
 
@@ -252,6 +258,7 @@ def summarise(
     }
     report["targets_met"] = sum(t["met"] for t in report["targets"].values())
     report["targets_run"] = len(report["targets"])
+    report["commissioning"] = commissioning_figures(judged)
     report["scenarios_passed"] = sum(r["passed"] for r in results.values())
     report["scenarios_run"] = len(results)
     report["phase_sweep_passed"] = sum(r["passed"] for r in sweeps.values())
@@ -259,6 +266,20 @@ def summarise(
     report["phase_sweep"] = phase_sweep(results, sweeps)
     report["scenarios"] = results
     return report
+
+
+def commissioning_figures(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Over the runs commissioned before their walk (the phase sweep's too): how many, in how
+    many the scan found every servo and the self-test passed, the scenarios each kind of robot
+    was calibrated for (one calibration run each), and the longest commissioning (wall s)."""
+    records = [r["commissioning"] for r in runs.values() if r.get("commissioning")]
+    return {
+        "runs": len(records),
+        "scan_found_all": sum(bool(c["scan_found_all"]) for c in records),
+        "selftest_passed": sum(bool(c["selftest_passed"]) for c in records),
+        "calibrated_for": sorted({c["profile"]["calibrated_for"] for c in records}),
+        "wall_s_max": max((c["wall_s"] for c in records), default=None),
+    }
 
 
 def meets(value: float | None, op: str, bound: float) -> bool:
@@ -284,14 +305,17 @@ def main(argv: list[str] | None = None) -> int:
         files = [f for f in files if f.stem in wanted]
     results: dict[str, dict[str, Any]] = {}
     sweeps: dict[str, dict[str, Any]] = {}
+    profiles = scenario.ProfileCache()  # each kind of robot calibrated once (docs/harness.md)
     for path in files:
         loaded = scenario.load_scenario_file(path)
         workdir = Path(tempfile.mkdtemp(prefix="bf", dir="/tmp"))
         try:
-            results[loaded["name"]] = scenario.run_scenario(loaded, workdir, workdir / "state")
+            results[loaded["name"]] = scenario.run_scenario(
+                loaded, workdir, workdir / "state", profiles
+            )
             if loaded["name"] == "dead-middle":  # again, on the gait the first run stored
                 results["dead-middle-stored"] = scenario.run_scenario(
-                    loaded, workdir / "again", workdir / "state"
+                    loaded, workdir / "again", workdir / "state", profiles
                 )
         finally:
             shutil.rmtree(workdir, ignore_errors=True)
@@ -300,7 +324,9 @@ def main(argv: list[str] | None = None) -> int:
         for variant in sweep_variants(loaded, args.sweep):
             workdir = Path(tempfile.mkdtemp(prefix="bf", dir="/tmp"))
             try:
-                sweeps[variant["name"]] = scenario.run_scenario(variant, workdir, workdir / "state")
+                sweeps[variant["name"]] = scenario.run_scenario(
+                    variant, workdir, workdir / "state", profiles
+                )
             finally:
                 shutil.rmtree(workdir, ignore_errors=True)
             swept = sweeps[variant["name"]]

@@ -30,8 +30,10 @@ Each path starts from walking with a segment pressing (some servo over 70 % of s
   daemon's status said grip just before it, and ``press_fraction_after_1s``).
 * ``exception_in_loop``: ``Runtime._advance`` made to raise (a bug in the loop; the daemon must
   switch torque off and exit 1), ``on_shutdown: hold``, in this process.
-* ``sigkill_execstoppost``: ``wormd`` on a ``wormsim --pty`` terminal (``on_shutdown: hold``)
-  SIGKILLed, then ``wormd-safe-stop`` run as the unit's ExecStopPost= with systemd's variables
+* ``sigkill_execstoppost``: ``wormd`` on a ``wormsim --pty`` terminal (``on_shutdown: hold``;
+  in its state directory the profile the real calibrations made of that robot,
+  ``bench._profiles``: on a real port wormd walks only with one) SIGKILLed, then
+  ``wormd-safe-stop`` run as the unit's ExecStopPost= with systemd's variables
   (``SERVICE_RESULT=signal EXIT_CODE=killed EXIT_STATUS=KILL``); torque read back on the
   terminal before the helper (``torque_on_before_helper``: what wormd left) and after it.
 * ``watchdog_abort``: the same with SIGABRT, the signal systemd's watchdog sends
@@ -157,6 +159,7 @@ import numpy as np
 
 from bench import _safety_daemon as wd
 from bench import _safety_files as files
+from bench._profiles import install_sim_profile
 from controller.daemon.logs import configure_logging
 from controller.daemon.runtime import Runtime
 from controller.tools.wormctl import Connection, request
@@ -315,10 +318,16 @@ async def exit_exception() -> dict[str, Any]:
     original = Runtime._advance
     armed = threading.Event()
 
-    def advance(self: Runtime, now_s: float, angles: list[float], grips: list[bool]) -> None:
+    def advance(
+        self: Runtime,
+        now_s: float,
+        angles: list[float],
+        grips: list[bool],
+        currents: list[list[float]],
+    ) -> None:
         if armed.is_set():
             raise ValueError("cannot convert float NaN to integer")  # a bug, as once seen
-        original(self, now_s, angles, grips)
+        original(self, now_s, angles, grips, currents)
 
     Runtime._advance = advance  # type: ignore[method-assign]
     try:
@@ -342,6 +351,8 @@ def exit_killed(signum: int, environment: dict[str, str]) -> dict[str, Any]:
     work = tmpdir("bsk")
     socket_path = work / "wormd.sock"
     config = wd.write_config(work / "wormd.yaml", {"safety": {"on_shutdown": "hold"}})
+    # a real terminal: walk needs the robot's profile (the real calibrations, bench._profiles)
+    install_sim_profile(work / "state", segments=6)
     try:
         with wd.wormsim("--segments", "6") as sim:
             daemon = wd.Wormd(

@@ -19,8 +19,10 @@ robot:
   # Default sign per position: A joints turn +theta/2, C joints -theta/2, mirrored on the far side.
   signs: [1, -1, -1, 1]
   # Per servo ID: goal position = sign * theta / 2 + offset_deg, so offset_deg is the servo
-  # position at which its segment's links are straight (theta = 0). The offsets are TO BE
-  # MEASURED PER ROBOT; 0.0 until then. Add `sign: -1` for a servo mounted the other way round.
+  # position at which its segment's links are straight (theta = 0). Do not type them in:
+  # `wormctl calibrate zero` measures every servo's offset and sign into the profile
+  # (<state_dir>/profile.yaml), which overrides these. They are used only on a robot without a
+  # profile (0.0: none). `sign: -1` here marks a servo mounted the other way round.
   calibration:
     1: {offset_deg: 0.0}
     2: {offset_deg: 0.0}
@@ -75,7 +77,8 @@ loop:
   full_read_every: 10           # temperature and voltage of one servo every 10th cycle
 
 grip:
-  current_threshold_ma: 250.0   # mean servo current of a segment pressing on the wall: measure it
+  # Used only until `wormctl calibrate press` measures each segment's own (the profile's).
+  current_threshold_ma: 250.0   # mean servo current of a segment pressing on the wall
   release_current_ma: 180.0     # below this a gripping segment has let go (hysteresis)
   search_rate_deg_per_s: 120.0
   confirm_cycles: 2

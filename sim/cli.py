@@ -23,7 +23,9 @@ over-temperature cut-out, ``"stuck_away": [IDS]`` for a stuck servo commanded aw
 it sticks), from which the harness times those detections.
 ``--control PATH``: a Unix socket at PATH through which faults are injected and cleared while
 the simulator runs (JSON lines, see :mod:`sim.control`; the daemon's ``sim.control_socket``):
-how a fault lands exactly at a gait step. It is listening before the tty path is printed.
+how a fault lands exactly at a gait step. Its ``straighten`` is a person's hands holding the
+limp links straight (``wormctl calibrate zero``'s request). It is listening before the tty path
+is printed.
 
 The first line on stdout is the path of the terminal to open (``/dev/pts/N``), flushed at once;
 nothing else is ever written to stdout. The simulator then answers on that terminal, like servos
@@ -116,7 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--control",
         metavar="PATH",
-        help="serve a control socket at PATH: inject and clear faults while running (sim.control)",
+        help="serve a control socket at PATH: inject and clear faults, straighten limp links "
+        "(sim.control)",
     )
     return parser
 

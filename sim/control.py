@@ -10,7 +10,9 @@ that knows, the daemon, tells the simulator: told of the simulator's control soc
 which the step begins, sends each one here and waits for the reply before it sends that cycle's
 next goal packet. In lockstep (``wormsim --lockstep``, ``loop.clock: lockstep``) the simulator's
 clock moves only at goal packets, so the fault takes effect at exactly the simulated time the
-step began, on any machine. The same socket serves ``wormctl fault`` against a ``wormsim --pty``.
+step began, on any machine. The same socket serves ``wormctl fault`` against a ``wormsim --pty``,
+and the hands of a person that commissioning asks for (``straighten``: the simulated-fault
+harness commissions each scenario's robot through the daemon before it walks).
 
 The protocol is the daemon's socket protocol in small (the line format, the reply shapes, the
 error codes and the line limit are :mod:`wormcore.wire`'s): a Unix stream socket, one JSON
@@ -25,10 +27,18 @@ object per line, each request answered by one line, in order::
     {"id": 3, "cmd": "faults"}
     {"id": 3, "ok": true, "result": {"t_s": 12.4, "active": [...], "pending": [...]}}
 
+    {"id": 4, "cmd": "straighten"}                or "angle_deg": A (default 0)
+    {"id": 4, "ok": true, "result": {"placed": [0, 1, 2, 3, 4, 5], "t_s": 12.4}}
+
 ``fault`` is a fault record as in the scenario files (:func:`sim.faults.fault_from_dict`: kind,
 servo or segment, at_s, the kind's parameter, duration_s); ``at_s`` in a reply is the robot time
-(seconds since it was made, :attr:`SimRobot.clock_s`) at which the fault takes effect. A bad line
-gets ``{"id": ..., "ok": false, "error": {"code": "...", "message": "..."}}`` (codes
+(seconds since it was made, :attr:`SimRobot.clock_s`) at which the fault takes effect.
+``straighten`` is a person's hands: every segment whose servos do not drive it (torque off, or
+dead) is put at ``angle_deg``, clipped to the links' range and the wall
+(:meth:`SimRobot.straighten`), as ``wormctl calibrate zero`` asks a person to hold the links
+straight once torque is off; ``placed`` lists those segments (a driven one cannot be moved by
+hand and stays), ``t_s`` is the robot time (the hands do not move the clock).
+A bad line gets ``{"id": ..., "ok": false, "error": {"code": "...", "message": "..."}}`` (codes
 ``bad_request``, ``bad_fault``, ``unknown_command``) and the connection stays open; a line over
 the limit gets ``bad_request`` and the connection is closed. Nothing a client sends stops the
 simulator, and nothing here decides when a fault is due: the caller sends it at that moment.
@@ -45,6 +55,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import socket
 import stat
@@ -67,6 +78,8 @@ from wormcore.wire import (
 #: How long the daemon waits for the simulator's reply.
 DEFAULT_TIMEOUT_S: Final = 2.0
 _CLEAR_KEYS = ("id", "cmd", "servo", "segment", "line")
+#: The requests the socket answers.
+COMMANDS: Final = ("inject", "clear", "faults", "straighten")
 
 
 class SimControlError(WormdError):
@@ -135,8 +148,21 @@ def handle_request(robot: SimRobot, request: object) -> dict[str, Any]:
             "active": [f.to_dict() for f in robot.active_faults()],
             "pending": [f.to_dict() for f in robot.pending_faults()],
         }
+    if cmd == "straighten":
+        _check_keys(request, ("id", "cmd", "angle_deg"))
+        angle = request.get("angle_deg", 0.0)
+        if (
+            isinstance(angle, bool)
+            or not isinstance(angle, int | float)
+            or not math.isfinite(angle)
+        ):
+            raise CommandError(
+                ErrorCode.BAD_REQUEST, f"angle_deg: expected a number of degrees, got {angle!r}"
+            )
+        return {"placed": robot.straighten(float(angle)), "t_s": robot.clock_s}
     raise CommandError(
-        ErrorCode.UNKNOWN_COMMAND, f"unknown command {cmd!r} (commands: inject, clear, faults)"
+        ErrorCode.UNKNOWN_COMMAND,
+        f"unknown command {cmd!r} (commands: {', '.join(COMMANDS)})",
     )
 
 

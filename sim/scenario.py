@@ -5,10 +5,13 @@
 Each scenario (YAML; ``scenarios/`` has the shipped ones) runs ``wormsim --pty --lockstep`` and
 ``wormd`` (``loop.clock: lockstep``) as two processes over a pseudo-terminal, on a clock they
 share (one control period per goal packet), so a run gives the same cycles on any machine. The
-harness drives the daemon through its socket (``fault`` for step faults, then ``walk``), polls
-``status``, and writes one JSON result per scenario into ``--out`` (default the current
-directory). It prints one verdict line per scenario; exit status 0 when every scenario held its
-expectations, 1 when one did not, 2 for a bad argument or scenario file.
+harness commissions the robot through the daemon's socket (``commission``, ``scan``,
+``selftest``, ``commission --done``, with the profile of its kind of robot, calibrated once per
+harness run by ``calibrate zero`` and ``calibrate press`` in a run of its own: ``ProfileCache``),
+then drives it (``fault`` for step faults, then ``walk``), polls ``status``, and writes one JSON
+result per scenario into ``--out`` (default the current directory). It prints one verdict line
+per scenario; exit status 0 when every scenario held its expectations, 1 when one did not, 2 for
+a bad argument or scenario file.
 
 A scenario::
 
@@ -27,6 +30,7 @@ A scenario::
       servo: {idle_current_ma: 80}                       # (sim.world; wormsim --world)
       servos: {5: {current_gain: 2.0, zero_offset_deg: 6}}
       reply_latency_s: 0.001
+    commission: true              # optional: commissioned before the walk (false: not)
     expect:
       detected_segments: [2]      # in this order; [] for none
       detect_cycles_max: 3        # or detect_steps_max
@@ -45,13 +49,17 @@ the last resume can be measured (``SETTLE_S`` + ``AFTER_S``).
 A result holds the detection latencies (cycles, seconds, steps) and the segments named, false
 positives, the time from detection to walking again, the true speeds before and after, each
 relearning run's kept gait against the references and (k <= 4) the optimum (``relearnings``),
-every fault's resolved onset (``faults``), and whether each expectation held.
-docs/harness.md describes the shared clock, how step faults reach the simulator, and how each
-latency is counted.
+every fault's resolved onset (``faults``), the commissioning (``commissioning``: the scan, the
+self-test, the profile), and whether each expectation held. Commissioning moves the
+simulator's clock and not the daemon's: faults at a time go into the simulator at the end of it,
+and its report is moved back by it, so every time in a result counts from the walk's start.
+docs/harness.md describes the shared clock, commissioning, how step faults reach the
+simulator, and how each latency is counted.
 """
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import json
 import shutil
@@ -67,9 +75,11 @@ from typing import Any
 import yaml
 
 from controller.daemon.config import config_from_mapping, control_period_s
+from controller.robot.profile import PROFILE_NAME
 from controller.tools.wormctl import request_sync, wait_for_daemon
 from learning.mdp import GaitMDP
 from learning.optimum import optimum
+from sim.control import SimControlClient, SimControlError
 from sim.faults import fault_from_dict
 from sim.world import check_world, world_from_mapping
 from wormcore.cliutil import EXIT_USAGE, OneLineParser
@@ -90,6 +100,7 @@ SCENARIO_KEYS = {
     "refine",
     "stored_gaits",
     "world",
+    "commission",
 }
 EXPECT_KEYS = {
     "detected_segments",
@@ -115,6 +126,9 @@ END_S = 20.0
 #: A step fault whose step has not come is waited for this much longer than the run would last.
 STEP_WAIT_S = 120.0
 STARTUP_S = 30.0
+#: How long the harness waits for a commissioning command's answer (a calibration takes
+#: seconds here: its goal packets are the simulator's clock).
+COMMISSION_TIMEOUT_S = 300.0
 
 
 def load_scenario_file(path: Path) -> dict[str, Any]:
@@ -144,6 +158,9 @@ def load_scenario_file(path: Path) -> dict[str, Any]:
         _check_fault(path, i, fault)
     if data.get("world") is not None:
         _check_world(path, data["world"], data["segments"])
+    data.setdefault("commission", True)
+    if not isinstance(data["commission"], bool):
+        raise ConfigError(f"{path}: commission: expected true or false, got {data['commission']!r}")
     data["expect"] = expect
     return data
 
@@ -190,12 +207,239 @@ def period_s(segments: int) -> float:
     return control_period_s(config_from_mapping({"robot": {"segments": segments}}))
 
 
-def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> dict[str, Any]:
-    """Run one scenario; returns its result record."""
+def robot_key(scenario: dict[str, Any]) -> str:
+    """What makes one scenario's robot another's for its calibration: its segments, its course
+    (as the simulator is given it) and its world. Not the seed: it seeds only the random effects
+    of faults, and no fault is in effect while a robot is commissioned."""
+    course = scenario.get("course") or {}
+    return json.dumps(
+        {
+            "segments": int(scenario["segments"]),
+            "wall_width_mm": float(course.get("wall_width_mm", 250.0)),
+            "friction": float(course.get("friction", 0.5)),
+            "narrowings": [[float(v) for v in n] for n in course.get("narrowings", [])],
+            "world": scenario.get("world") or {},
+        },
+        sort_keys=True,
+    )
+
+
+class ProfileCache:
+    """The profiles calibrated in one harness run, one per distinct robot (:func:`robot_key`):
+    each entry is the profile file's text, the scenario whose run had it made, and what the
+    calibration found."""
+
+    def __init__(self) -> None:
+        self._entries: dict[str, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, key: str) -> dict[str, Any] | None:
+        return self._entries.get(key)
+
+    def put(self, key: str, entry: dict[str, Any]) -> None:
+        self._entries[key] = entry
+
+
+def _sim_request(control_path: Path, cmd: str, **fields: Any) -> dict[str, Any]:
+    """One request to the simulator's control socket (``sim.control``); its result."""
+
+    async def ask() -> dict[str, Any]:
+        client = SimControlClient(control_path, timeout_s=10.0)
+        try:
+            return await client.request(cmd, **fields)
+        finally:
+            await client.close()
+
+    try:
+        return asyncio.run(ask())
+    except SimControlError as exc:
+        raise RuntimeError(f"the simulator's control socket, {cmd}: {exc}") from None
+
+
+def _command(socket_path: Path, cmd: str, args: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A daemon command that must be answered ok (a commissioning job: seconds); its result."""
+    reply = request_sync(socket_path, cmd, args, timeout_s=COMMISSION_TIMEOUT_S)
+    if not reply.get("ok"):
+        what = " ".join([cmd, *(str(v) for v in (args or {}).values())])
+        raise RuntimeError(f"{what} refused: {(reply.get('error') or {}).get('message')}")
+    result: dict[str, Any] = reply["result"]
+    return result
+
+
+def _without_text(result: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in result.items() if k not in ("text", "profile")}
+
+
+def commission(socket_path: Path, control_path: Path, *, calibrate: bool) -> dict[str, Any]:
+    """Commission the daemon's robot through its socket, as a person does with wormctl:
+    ``commission``, ``scan``, with ``calibrate`` ``calibrate zero`` stage ``limp``, the
+    simulator's hands straightening the limp links (``straighten`` on its control socket),
+    ``calibrate zero`` and ``calibrate press``, then ``selftest`` and ``commission --done``.
+    Without ``calibrate`` the profile must be in the state directory already. Returns what
+    they found (a refusal is a RuntimeError naming the command)."""
+    started = time.monotonic()
+    _command(socket_path, "commission", {"action": "enter"})
+    scan = _command(socket_path, "scan")
+    record: dict[str, Any] = {
+        "calibrated": calibrate,
+        "scan_found_all": scan["found_all"],
+        "scan_missing": scan["missing"],
+        "scan_unexpected": scan["unexpected"],
+    }
+    if calibrate:
+        _command(socket_path, "calibrate", {"what": "zero", "stage": "limp"})
+        record["straightened"] = _sim_request(control_path, "straighten")["placed"]
+        zero = _command(socket_path, "calibrate", {"what": "zero"})
+        press = _command(socket_path, "calibrate", {"what": "press"})
+        record["calibration"] = {"zero": _without_text(zero), "press": _without_text(press)}
+    selftest = _command(socket_path, "selftest")
+    record["selftest_passed"] = bool(selftest["passed"])
+    record["selftest_failed"] = selftest["failed"]
+    record["state"] = _command(socket_path, "commission", {"action": "done"})["state"]
+    record["wall_s"] = round(time.monotonic() - started, 2)
+    return record
+
+
+def _install_profile(state_dir: Path, text: str) -> None:
+    """The cached profile into ``state_dir``, as the daemon writes it (whole, mode 0640)."""
+    state_dir.mkdir(parents=True, exist_ok=True)
+    target = state_dir / PROFILE_NAME
+    partial = target.with_name(f".{PROFILE_NAME}.harness")
+    partial.write_text(text, encoding="utf-8")
+    partial.chmod(0o640)
+    partial.replace(target)
+
+
+class _Run:
+    """``wormsim --pty --lockstep`` and ``wormd`` on its terminal, as a scenario runs them."""
+
+    def __init__(
+        self,
+        scenario: dict[str, Any],
+        workdir: Path,
+        state_dir: Path,
+        *,
+        faults_path: Path | None = None,
+        report_path: Path | None = None,
+    ) -> None:
+        workdir.mkdir(parents=True, exist_ok=True)
+        segments = int(scenario["segments"])
+        self.period = period_s(segments)
+        self.control_path = workdir / "sim.sock"
+        self.socket_path = workdir / "wormd.sock"
+        course = scenario["course"]
+        sim_cmd = [
+            sys.executable, "-m", "sim.cli", "--pty", "--lockstep", f"{self.period:.9f}",
+            "--segments", str(segments), "--seed", str(scenario["seed"]),
+            "--control", str(self.control_path),
+            "--wall-width-mm", str(course.get("wall_width_mm", 250.0)),
+            "--friction", str(course.get("friction", 0.5)),
+        ]  # fmt: skip
+        if faults_path is not None:
+            sim_cmd += ["--faults", str(faults_path)]
+        if report_path is not None:
+            sim_cmd += ["--report", str(report_path)]
+        for x0, x1, width in course.get("narrowings", []):
+            sim_cmd += ["--narrowing", f"{x0}:{x1}:{width}"]
+        if scenario.get("world") is not None:
+            world_path = workdir / "world.yaml"
+            world_path.write_text(yaml.safe_dump({"world": scenario["world"]}))
+            sim_cmd += ["--world", str(world_path)]
+        self.sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        self.daemon: subprocess.Popen[bytes] | None = None
+        try:
+            assert self.sim.stdout is not None
+            tty = self.sim.stdout.readline().decode().strip()
+            if not tty.startswith("/dev/"):
+                raise RuntimeError(f"wormsim did not start: {tty!r}")
+            config = {
+                "robot": {"segments": segments},
+                "bus": {"port": tty},
+                "loop": {"clock": "lockstep"},
+                "logging": {"format": "json"},
+                "socket": {"path": str(self.socket_path)},
+                "state_dir": str(state_dir),
+                "relearn": scenario.get("relearn", {}),
+                "health": scenario.get("health", {}),
+                "refine": scenario.get("refine", {}),
+                "sim": {"control_socket": str(self.control_path)},
+            }
+            config_path = workdir / "wormd.yaml"
+            config_path.write_text(yaml.safe_dump(config))
+            with (workdir / "wormd.log").open("wb") as log_file:
+                self.daemon = subprocess.Popen(
+                    [sys.executable, "-m", "controller.daemon.main", "--config", str(config_path)],
+                    stdout=log_file,
+                    stderr=subprocess.STDOUT,
+                )
+            wait_for_daemon(self.socket_path, self.daemon, STARTUP_S)
+            # its socket answers before its first cycle: wait for that cycle, after which its
+            # clock stands until the walk, so the walk begins on cycle 1 however fast this is
+            started = time.monotonic()
+            while self.cycles() < 1:
+                if time.monotonic() - started > STARTUP_S:
+                    raise RuntimeError("wormd ran no control cycle")
+                time.sleep(0.01)
+        except BaseException:
+            self.close()
+            raise
+
+    def cycles(self) -> int:
+        cycles: int = request_sync(self.socket_path, "status")["result"]["loop"]["cycles"]
+        return cycles
+
+    def stop_daemon(self) -> int:
+        """SIGTERM to the daemon (its safe stop); its exit status."""
+        assert self.daemon is not None
+        self.daemon.send_signal(signal.SIGTERM)
+        return self.daemon.wait(timeout=20)
+
+    def close(self) -> None:
+        for process in (self.daemon, self.sim):
+            if process is not None and process.poll() is None:
+                process.send_signal(signal.SIGTERM)
+                try:
+                    process.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+
+
+def calibrate_robot(scenario: dict[str, Any], workdir: Path) -> dict[str, Any]:
+    """A calibration run of ``scenario``'s robot (its own simulator and daemon, no fault):
+    commissioned with the calibrations; the profile's text and what was found (a ProfileCache
+    entry)."""
+    state_dir = workdir / "state"
+    run = _Run(scenario, workdir, state_dir)
+    try:
+        record = commission(run.socket_path, run.control_path, calibrate=True)
+        text = (state_dir / PROFILE_NAME).read_text(encoding="utf-8")
+        run.stop_daemon()
+    finally:
+        run.close()
+    return {"profile_text": text, "calibrated_for": scenario["name"], "record": record}
+
+
+def run_scenario(
+    scenario: dict[str, Any],
+    workdir: Path,
+    state_dir: Path,
+    profiles: ProfileCache | None = None,
+) -> dict[str, Any]:
+    """Run one scenario; returns its result record.
+
+    Unless the scenario says ``commission: false``, its robot is commissioned before it walks
+    (docs/harness.md): the profile of its kind of robot comes from ``profiles`` or, the first
+    time, from a calibration run (then kept in ``profiles``), and is put into ``state_dir``
+    before the daemon starts; the daemon then goes through ``commission``, ``scan``,
+    ``selftest`` and ``commission --done``, and the faults at a time go in through the
+    simulator's control socket, on the walk's clock."""
 
     workdir.mkdir(parents=True, exist_ok=True)
     segments = int(scenario["segments"])
     period = period_s(segments)
+    commissioned = scenario.get("commission", True)
     faults = []  # to the simulator: those at a time
     step_faults = []  # to the daemon, which forwards them at their step (see the docstring)
     for fault in scenario["faults"]:
@@ -206,107 +450,106 @@ def run_scenario(scenario: dict[str, Any], workdir: Path, state_dir: Path) -> di
         if "at_cycle" in record:
             record["at_s"] = float(record.pop("at_cycle")) * period
         faults.append(record)
-    faults_path = workdir / "faults.yaml"
-    faults_path.write_text(yaml.safe_dump({"faults": faults}))
-    control_path = workdir / "sim.sock"
+    faults_path = None
+    profile: dict[str, Any] | None = None
+    cached = False
+    if commissioned:
+        key = robot_key(scenario)
+        profile = None if profiles is None else profiles.get(key)
+        cached = profile is not None
+        if profile is None:
+            profile = calibrate_robot(scenario, workdir / "calibration")
+            if profiles is not None:
+                profiles.put(key, profile)
+        _install_profile(state_dir, profile["profile_text"])
+    else:  # on the simulator's clock from its start, which is the walk's
+        faults_path = workdir / "faults.yaml"
+        faults_path.write_text(yaml.safe_dump({"faults": faults}))
     report_path = workdir / "positions.jsonl"
-    course = scenario["course"]
-    sim_cmd = [
-        sys.executable, "-m", "sim.cli", "--pty", "--lockstep", f"{period:.9f}",
-        "--segments", str(segments), "--seed", str(scenario["seed"]),
-        "--faults", str(faults_path), "--report", str(report_path),
-        "--control", str(control_path),
-        "--wall-width-mm", str(course.get("wall_width_mm", 250.0)),
-        "--friction", str(course.get("friction", 0.5)),
-    ]  # fmt: skip
-    for x0, x1, width in course.get("narrowings", []):
-        sim_cmd += ["--narrowing", f"{x0}:{x1}:{width}"]
-    if scenario.get("world") is not None:
-        world_path = workdir / "world.yaml"
-        world_path.write_text(yaml.safe_dump({"world": scenario["world"]}))
-        sim_cmd += ["--world", str(world_path)]
-    sim = subprocess.Popen(sim_cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    daemon: subprocess.Popen[bytes] | None = None
+    run = _Run(scenario, workdir, state_dir, faults_path=faults_path, report_path=report_path)
+    socket_path = run.socket_path
     polls: list[dict[str, Any]] = []
+    commissioning: dict[str, Any] | None = None
+    offset_s = 0.0  # the simulator's clock less the walk's (the daemon's)
     try:
-        assert sim.stdout is not None
-        tty = sim.stdout.readline().decode().strip()
-        if not tty.startswith("/dev/"):
-            raise RuntimeError(f"wormsim did not start: {tty!r}")
-        socket_path = workdir / "wormd.sock"
-        config = {
-            "robot": {"segments": segments},
-            "bus": {"port": tty},
-            "loop": {"clock": "lockstep"},
-            "logging": {"format": "json"},
-            "socket": {"path": str(socket_path)},
-            "state_dir": str(state_dir),
-            "relearn": scenario.get("relearn", {}),
-            "health": scenario.get("health", {}),
-            "refine": scenario.get("refine", {}),
-            "sim": {"control_socket": str(control_path)},
-        }
-        config_path = workdir / "wormd.yaml"
-        config_path.write_text(yaml.safe_dump(config))
-        with (workdir / "wormd.log").open("wb") as log_file:
-            daemon = subprocess.Popen(
-                [sys.executable, "-m", "controller.daemon.main", "--config", str(config_path)],
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-            )
-            wait_for_daemon(socket_path, daemon, STARTUP_S)
-            # its socket answers before its first cycle: wait for that cycle, after which its
-            # clock stands until the walk, so the walk begins on cycle 1 however fast this is
-            started = time.monotonic()
-            while request_sync(socket_path, "status")["result"]["loop"]["cycles"] < 1:
-                if time.monotonic() - started > STARTUP_S:
-                    raise RuntimeError("wormd ran no control cycle")
-                time.sleep(0.01)
-            for args in step_faults:
-                reply = request_sync(socket_path, "fault", args)
-                if not reply.get("ok"):
-                    raise RuntimeError(f"step fault {args} refused: {reply.get('error')}")
-            walk_args = {"gait": scenario["gait"]} if scenario.get("gait") else {}
-            reply = request_sync(socket_path, "walk", walk_args)
-            if not reply.get("ok"):
-                raise RuntimeError(f"walk refused: {reply.get('error')}")
-            duration = float(scenario["duration_s"])
-            deadline = time.monotonic() + 20.0 * duration + 120.0  # a stuck run still ends
-            while time.monotonic() < deadline:
-                status = request_sync(socket_path, "status")["result"]
-                polls.append(status)
-                virtual = status["loop"]["cycles"] * period
-                resumes = status.get("resumes") or []
-                # every time fault comes to pass, however long the learning held the clock
-                end = max(
-                    [duration] + [f["at_s"] + SETTLE_S + AFTER_S for f in faults if "at_s" in f]
+        if commissioned:
+            assert profile is not None
+            commissioning = commission(socket_path, run.control_path, calibrate=False)
+            commissioning["profile"] = {
+                "calibrated_for": profile["calibrated_for"],
+                "cached": cached,
+                "calibration": profile["record"].get("calibration"),
+                "calibration_straightened": profile["record"].get("straightened"),
+                "calibration_scan_found_all": profile["record"]["scan_found_all"],
+                "calibration_selftest_passed": profile["record"]["selftest_passed"],
+                "calibration_wall_s": profile["record"]["wall_s"],
+            }
+            # the daemon's clock stood through it (no cycle: the jobs' goal packets moved the
+            # simulator's alone), so the walk still begins on the daemon's cycle 1
+            cycles = run.cycles()
+            if cycles != 1:
+                raise RuntimeError(
+                    f"wormd's lockstep clock ran while commissioning (cycle {cycles} before the "
+                    "walk, 1 expected): the walk would not begin on cycle 1"
                 )
-                if resumes:  # walk on long enough to measure the speed after
-                    end = max(end, resumes[-1]["at_s"] + SETTLE_S + AFTER_S)
-                # and every step fault, while the robot can still walk to its step
-                records = status.get("step_faults") or []
-                for record in records:
-                    if record.get("cycle") is not None:
-                        end = max(end, record["cycle"] * period + SETTLE_S + AFTER_S)
-                waiting = any(f["state"] == "pending" for f in records)
-                if waiting and status["state"] != "immobile" and virtual < end + STEP_WAIT_S:
-                    end = virtual + 1.0
-                if virtual >= end and status["state"] != "relearning":
-                    break
-                time.sleep(POLL_S)
-            final = request_sync(socket_path, "status")["result"]
-            daemon.send_signal(signal.SIGTERM)
-            daemon_status = daemon.wait(timeout=20)
+            offset_s = _sim_request(run.control_path, "faults")["t_s"] - cycles * period
+            commissioning["sim_s"] = round(offset_s, 9)
+            for record in faults:  # a fault at a time counts from the walk's start
+                moved = dict(record, at_s=float(record.get("at_s", 0.0)) + offset_s)
+                _sim_request(run.control_path, "inject", fault=moved)
+        for args in step_faults:
+            reply = request_sync(socket_path, "fault", args)
+            if not reply.get("ok"):
+                raise RuntimeError(f"step fault {args} refused: {reply.get('error')}")
+        walk_args = {"gait": scenario["gait"]} if scenario.get("gait") else {}
+        reply = request_sync(socket_path, "walk", walk_args)
+        if not reply.get("ok"):
+            raise RuntimeError(f"walk refused: {reply.get('error')}")
+        duration = float(scenario["duration_s"])
+        deadline = time.monotonic() + 20.0 * duration + 120.0  # a stuck run still ends
+        while time.monotonic() < deadline:
+            status = request_sync(socket_path, "status")["result"]
+            polls.append(status)
+            virtual = status["loop"]["cycles"] * period
+            resumes = status.get("resumes") or []
+            # every time fault comes to pass, however long the learning held the clock
+            end = max([duration] + [f["at_s"] + SETTLE_S + AFTER_S for f in faults if "at_s" in f])
+            if resumes:  # walk on long enough to measure the speed after
+                end = max(end, resumes[-1]["at_s"] + SETTLE_S + AFTER_S)
+            # and every step fault, while the robot can still walk to its step
+            records = status.get("step_faults") or []
+            for record in records:
+                if record.get("cycle") is not None:
+                    end = max(end, record["cycle"] * period + SETTLE_S + AFTER_S)
+            waiting = any(f["state"] == "pending" for f in records)
+            if waiting and status["state"] != "immobile" and virtual < end + STEP_WAIT_S:
+                end = virtual + 1.0
+            if virtual >= end and status["state"] != "relearning":
+                break
+            time.sleep(POLL_S)
+        final = request_sync(socket_path, "status")["result"]
+        daemon_status = run.stop_daemon()
     finally:
-        for process in (daemon, sim):
-            if process is not None and process.poll() is None:
-                process.send_signal(signal.SIGTERM)
-                try:
-                    process.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-    positions = [json.loads(line) for line in report_path.read_text().splitlines() if line]
-    return summarise(scenario, final, positions, period, daemon_status)
+        run.close()
+    positions = on_walk_clock(
+        [json.loads(line) for line in report_path.read_text().splitlines() if line],
+        offset_s,
+        period,
+    )
+    for record in final.get("step_faults") or []:
+        if record.get("sim_at_s") is not None:
+            record["sim_at_s"] = record["sim_at_s"] - offset_s
+    return summarise(scenario, final, positions, period, daemon_status, commissioning)
+
+
+def on_walk_clock(
+    positions: list[dict[str, Any]], offset_s: float, period: float
+) -> list[dict[str, Any]]:
+    """The simulator's report on the walk's clock: its times less ``offset_s`` (the simulated
+    time commissioning took), from the daemon's cycle 1 on (the reports of the commissioning's
+    own cycles before it are left out)."""
+    moved = [p | {"t_s": p["t_s"] - offset_s} for p in positions]
+    return [p for p in moved if p["t_s"] >= period - 1e-6]
 
 
 def _speed_between(positions: list[dict[str, Any]], t0_s: float, t1_s: float) -> float:
@@ -325,6 +568,7 @@ def summarise(
     positions: list[dict[str, Any]],
     period: float,
     daemon_status: int,
+    commissioning: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     faults = scenario["faults"]
     onsets = fault_onsets(faults, final, period)
@@ -486,6 +730,7 @@ def summarise(
         "cycles": final["loop"]["cycles"],
         "period_s": period,
         "daemon_exit_status": daemon_status,
+        "commissioning": commissioning,
     }
     result["failed_expectations"] = check(scenario["expect"], result)
     result["passed"] = not result["failed_expectations"]
@@ -669,6 +914,15 @@ def check(expect: dict[str, Any], result: dict[str, Any]) -> list[str]:
         failed.append(f"{result['false_positives']} false positives")
     if result["daemon_exit_status"] != 0:
         failed.append(f"wormd exited with status {result['daemon_exit_status']}")
+    commissioning = result.get("commissioning")
+    if commissioning is not None:
+        if not commissioning["scan_found_all"]:
+            failed.append(
+                f"the scan did not find every servo (missing {commissioning['scan_missing']}, "
+                f"unexpected {commissioning['scan_unexpected']})"
+            )
+        if not commissioning["selftest_passed"]:
+            failed.append(f"the self-test failed (segments {commissioning['selftest_failed']})")
     return failed
 
 
@@ -689,11 +943,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     args.out.mkdir(parents=True, exist_ok=True)
     failures = 0
+    profiles = ProfileCache()  # one calibration per kind of robot in this run
     for scenario in scenarios:
         workdir = Path(tempfile.mkdtemp(prefix="wsc", dir="/tmp"))
         state_dir = args.state_dir or (workdir / "state")
         try:
-            result = run_scenario(scenario, workdir, state_dir)
+            result = run_scenario(scenario, workdir, state_dir, profiles)
         except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
             result = {"scenario": scenario["name"], "passed": False, "error": str(exc)}
         (args.out / f"{scenario['name']}.json").write_text(json.dumps(result, indent=1))

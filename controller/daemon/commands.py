@@ -28,7 +28,6 @@ import structlog
 
 from controller.daemon.commissioning import (
     COMMISSIONING_COMMANDS,
-    NEEDS_COMMISSIONING,
     Commissioning,
 )
 from controller.daemon.config import GaitConfig, RelearnConfig
@@ -67,10 +66,12 @@ COMMANDS = (
     *COMMISSIONING_COMMANDS,
 )
 #: Commands that need the servos: refused while the bus is lost (estop is remembered).
-BUS_COMMANDS = ("walk", "relax", "estop", "health", *NEEDS_COMMISSIONING, "commission")
+BUS_COMMANDS = ("walk", "relax", "estop", "health")
 #: Commands that only read or arrange (a step fault waits for its step): they leave a held
-#: lockstep clock standing.
-CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm", "profile"})
+#: lockstep clock standing. The commissioning commands are among them: their jobs' own goal
+#: packets move the simulator's clock, and the loop's cycle count stays where it was (a run's
+#: first walk lands on the same cycle however long commissioning took).
+CLOCK_QUERIES = frozenset({"status", "gaits", "fault", "arm", *COMMISSIONING_COMMANDS})
 #: Commands refused while the estop is latched (``estopped``, until ``arm``).
 LATCHED_REFUSED = frozenset({"walk", "relax", "learn", "health", "calibrate", "selftest"})
 #: (command, action) of LATCHED_REFUSED that are allowed while latched: they only make it safer.

@@ -1,10 +1,12 @@
 """The ``commissioning`` state and its commands: bringing the robot's servos up through the daemon.
 
-The daemon owns the bus, so commissioning goes through it: ``commission`` (``action``
-``enter``) stops the control loop's traffic (no gait runs, no goals are written, no servo is
-read by the loop) and hands the line to one commissioning job at a time; ``commission``
-(``action`` ``done``) takes the servos over again (safe torque-on) with the profile just
-written, and the daemon is ``idle``.
+The daemon owns the bus, so commissioning goes through it, also while no servo answers (a
+wrong baud rate, servos without power: the line is silent but the port is open; only a port
+that failed refuses): ``commission`` (``action`` ``enter``) stops the control loop's traffic
+(no gait runs, no goals are written, no servo is read by the loop, a lost line is not polled)
+and hands the line to one commissioning job at a time; ``commission`` (``action`` ``done``)
+takes the servos over again (safe torque-on; on a line still silent, the bus link does once
+they answer) with the profile just written, and the daemon is ``idle``.
 
 The jobs (``controller.robot.commission``):
 
@@ -54,7 +56,7 @@ from controller.robot.profile import (
     profile_path,
     save_profile,
 )
-from controller.robot.segments import ServoMap
+from controller.robot.segments import DEFAULT_GRIP_FRACTION, ServoMap
 from wormcore import protocol as proto
 from wormcore.wire import CommandError, ErrorCode
 
@@ -151,12 +153,15 @@ class Commissioning:
         latch: EstopLatch,
         period_s: float,
         line: Callable[[], LineInfo],
+        grip_fraction: float = DEFAULT_GRIP_FRACTION,
         sleep: Sleep = asyncio.sleep,
     ) -> None:
         """``config_map``: the config's servos, signs and limits (the procedures apply the
         profile's calibration to it themselves); ``period_s``: the procedures' cycle;
         ``line()``: the line as the profile records it; ``sleep``: the procedures' waits (in
-        lockstep a mere yield: the goal packets are the simulator's clock)."""
+        lockstep a mere yield: the goal packets are the simulator's clock); ``grip_fraction``:
+        the grip current, as a fraction of stall, at which ``calibrate press`` measures the hold
+        (``grip.current_fraction_of_stall``)."""
         self._host = host
         self._bus = bus
         self._servo_map = config_map
@@ -165,6 +170,7 @@ class Commissioning:
         self._period_s = period_s
         self._line = line
         self._sleep = sleep
+        self._grip_fraction = grip_fraction
         self.job: Job | None = None
         self._task: asyncio.Task[dict[str, Any]] | None = None
         self._handlers: dict[str, Callable[[Args], Awaitable[dict[str, Any]]]] = {
@@ -182,6 +188,12 @@ class Commissioning:
         return profile_path(self.state_dir)
 
     async def handle(self, cmd: str, args: Args) -> dict[str, Any]:
+        if cmd != "profile" and self._bus.lost:  # the port itself failed (a silent line is not)
+            raise CommandError(
+                ErrorCode.REFUSED,
+                f"{cmd} needs the port, which is lost ({self._bus.lost_error}); it waits until "
+                "the port is back",
+            )
         if cmd in NEEDS_COMMISSIONING and self._host.state is not State.COMMISSIONING:
             raise CommandError(
                 ErrorCode.REFUSED,
@@ -415,6 +427,7 @@ class Commissioning:
             self._servo_map,
             period_s=self._period_s,
             line=self._line(),
+            grip_fraction=self._grip_fraction,
             before_sign_check=let_go,
             progress=self._progress(job),
             sleep=self._sleep,
@@ -430,6 +443,7 @@ class Commissioning:
             self._servo_map,
             profile,
             period_s=self._period_s,
+            grip_fraction=self._grip_fraction,
             line=self._line(),
             progress=self._progress(job),
             sleep=self._sleep,

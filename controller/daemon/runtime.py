@@ -70,6 +70,7 @@ from controller.daemon.state import LOGGER, REST_DEG, BoundedLog, Snapshot, Stat
 from controller.robot.health import Failure, HealthMonitor
 from controller.robot.odometry import Odometer
 from controller.robot.power import PowerError, PowerReport, safe_torque_on, write_angle_limits
+from controller.robot.press import PressLimits
 from controller.robot.profile import LineInfo, Profile, ProfileError, load_profile
 from controller.robot.segments import RobotConfig, ServoMap, make_segments
 from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
@@ -179,7 +180,7 @@ class Runtime:
             active=tuple(range(n)),
         )
         self.odometer = Odometer(params)
-        self.health = HealthMonitor(servo_map, config.health, geometry.max_angle_deg, params.servo)
+        self.health = HealthMonitor(servo_map, config.health, geometry.max_angle_deg)
         state_dir = Path(config.state_dir) if config.state_dir else default_state_dir()
         self.relearn = RelearnSupervisor(
             params,
@@ -237,8 +238,11 @@ class Runtime:
             latch=self.latch,
             period_s=self.period_s,
             line=self._line_info,
+            grip_fraction=config.grip.current_fraction_of_stall,
             sleep=_yield if self.lockstep else asyncio.sleep,
         )
+        #: servos a torque-on left off, and why (status ``torque_left_off``)
+        self.left_off: dict[int, str] = {}
         self.profile: Profile | None = None
         self.profile_problem: str | None = None  # why there is no usable profile
         self._load_profile()
@@ -305,10 +309,13 @@ class Runtime:
             profile = load_profile(path, self.config_map.ids)
         except ProfileError as exc:
             self.profile, self.profile_problem = None, str(exc)
+            self.health.use_profile(None)
             if path.exists():
                 log.error("profile_unusable", path=str(path), error=str(exc))
+            self.executor.limit_presses(self._press_limits(None))
             return
         self.profile = profile
+        self.health.use_profile(profile)  # None of it without a press calibration
         self.profile_problem = (
             None
             if profile.press_calibrated
@@ -327,6 +334,31 @@ class Runtime:
             created_at=profile.created_at,
             zero=profile.zero_calibrated,
             press=profile.press_calibrated,
+        )
+        self.executor.limit_presses(self._press_limits(profile))
+
+    def _press_limits(self, profile: Profile | None) -> PressLimits:
+        """How the presses are bounded: by the profile's grip depths once it has a press
+        calibration; else by measured current, against the config's fraction of the datasheet's
+        stall current."""
+        ids = self.servo_map.ids
+        fraction = self.config.grip.current_fraction_of_stall
+        if profile is not None and profile.press_calibrated:
+            if not math.isclose(profile.grip_fraction, fraction):
+                log.warning(
+                    "grip_fraction_differs",
+                    profile=profile.grip_fraction,
+                    config=fraction,
+                    done="presses go to the profile's grip current (its thresholds were "
+                    "measured there)",
+                    hint="run `wormctl calibrate press` again to grip at the config's",
+                )
+            return PressLimits.from_profile(profile, ids)
+        return PressLimits.measured(
+            ids,
+            model_params(self.config).servo.stall_current_ma,
+            fraction,
+            [segment.grip.threshold_ma for segment in self.segments],
         )
 
     def refuse_without_profile(self, cmd: str) -> None:
@@ -415,12 +447,19 @@ class Runtime:
         except PowerError as exc:
             log.error("torque_on_refused", mode=mode.name.lower(), error=str(exc))
             return None
+        self.left_off = {sid: why for sid, why in self.left_off.items() if sid not in servo_ids}
+        self.left_off.update(dict.fromkeys(report.silent, "no answer"))
+        self.left_off.update(report.refused)
         if report.left_off:
             log.warning(
                 "servos_left_torque_off",
                 silent=sorted(report.silent),
                 refused=list(report.refused.values()),
-                hint="their goal could not be set to where they stand; torque stays off on them",
+                hint=(
+                    "their goal could not be set to where they stand, so torque stays off on "
+                    "them: check their power and wiring (`wormctl commission`, `wormctl scan`), "
+                    "or move a shaft that stands beyond its angle limits back by hand"
+                ),
             )
         return report
 
@@ -549,10 +588,15 @@ class Runtime:
         while not self._stopping.is_set():
             if lockstep:
                 # no waiting for the wall clock: time is the cycle count (a relearning run
-                # holds the robot for LOCKSTEP_LEARN_S of it, see RelearnSupervisor); while
-                # commissioning the procedures' goal packets are the clock: the loop idles
-                idle = self.state is State.COMMISSIONING
-                await asyncio.sleep(period if idle else 0)
+                # holds the robot for LOCKSTEP_LEARN_S of it, see RelearnSupervisor)
+                if self.state is State.COMMISSIONING:
+                    # the jobs' goal packets are the clock: no cycle, no time of the loop's own
+                    await asyncio.sleep(period)
+                    notifier = self.notifier
+                    if notifier is not None and notifier.watchdog_interval_s is not None:
+                        notifier.watchdog()
+                    continue
+                await asyncio.sleep(0)
                 if self._stopping.is_set():
                     break
                 next_s = loop.time()
@@ -615,7 +659,10 @@ class Runtime:
 
     async def _period(self, now_s: float) -> None:
         """One period's work: a control cycle while the bus is up; while it is lost, the
-        reconnection (nothing is sent: the servos hold their last goals with torque on)."""
+        reconnection (nothing is sent: the servos hold their last goals with torque on).
+        While commissioning nothing at all: the line belongs to its jobs."""
+        if self.state is State.COMMISSIONING:
+            return
         if self.link.lost:
             await self.link.poll(now_s)
             return
@@ -632,6 +679,11 @@ class Runtime:
             goals = self._goals(self.goal_angles)
             if goals:
                 await self.bus.write_goals(goals)
+        sent = self.goal_angles if self.torque_on else None
+        low, high = self.servo_map.limits_deg
+        for k, segment in enumerate(self.segments):  # a grip: a press held short of the goal sent
+            goal = sent[k] if sent is not None and k in self.working else math.nan
+            segment.grip.aim(min(max(goal, low), high) if math.isfinite(goal) else math.nan)
         if not await self.schedule.read(self.stats.cycles, late_s=self._late_s):
             self.health.discard_cycle()  # a silent line: nobody's misses count
             self.link.line_silent()  # raises BusLostError once it has lasted
@@ -648,9 +700,18 @@ class Runtime:
         commanded = self.goal_angles if self.torque_on else None
         # a failure's at_s, like every time in status: seconds since the daemon started
         self._pending_failures += self.health.end_cycle(
-            self.segments, commanded, pressing, round(now_s - self._started_s, 3)
+            self.segments,
+            commanded,
+            pressing,
+            round(now_s - self._started_s, 3),
+            self.executor.grip_targets if stepping else None,
         )
-        self._advance(now_s, angles, grips)
+        currents = [
+            [s.current_ma if s.ok else math.nan for s in seg.servos] for seg in self.segments
+        ]
+        self._advance(now_s, angles, grips, currents)
+        for event in self.executor.take_press_events():  # one per spell
+            log.warning("press_at_stall", **event.as_dict(self._started_s))
         if self.faults.due:  # a step began that faults wait for: they go in before its goals
             await self.faults.forward()
         if self._pending_failures:
@@ -676,8 +737,15 @@ class Runtime:
 
     # ------------------------------------------------------------------------- step advance
 
-    def _advance(self, now_s: float, angles: list[float], grips: list[bool]) -> None:
-        """The state machine's per-cycle work: steps of the gait, or relaxing."""
+    def _advance(
+        self,
+        now_s: float,
+        angles: list[float],
+        grips: list[bool],
+        currents: list[list[float]],
+    ) -> None:
+        """The state machine's per-cycle work: steps of the gait, or relaxing; otherwise the
+        held presses bounded by their currents."""
         executor = self.executor
         if self.state is State.WALKING and self.gait is not None:
             if executor.done:
@@ -699,12 +767,14 @@ class Runtime:
                 self._walk_steps_started += 1
                 if self.faults.held:
                     self.faults.began(self.steps_done, self.health.cycle)
-            self.goal_angles = executor.update(now_s, angles, grips)
+            self.goal_angles = executor.update(now_s, angles, grips, currents)
         elif self._relaxing:
-            executor.update(now_s, angles, grips)
+            executor.update(now_s, angles, grips, currents)
             if executor.done:
                 self._relaxing = False
                 log.info("relaxed")
+        elif self.torque_on and self.goal_angles is not None:
+            self.goal_angles = executor.hold(now_s, angles, grips, currents, self.goal_angles)
 
     def _step_ended(self, now_s: float) -> None:
         """A step of the gait ended: health judges it, the refiner learns from it."""
@@ -713,7 +783,6 @@ class Runtime:
             self.segments,
             executor.grip_targets,
             [phase == Phase.GRIPPED.value for phase in executor.phases],
-            self.odometer.contact_deg,
         )
         self.steps_done += 1
         self.step_end_cycles.append(self.health.cycle)
@@ -973,7 +1042,8 @@ class Runtime:
         if cleared:
             log.warning("failures_cleared", segments=cleared, why="commissioning done")
         self._set_working()
-        await self._take_over(proto.TorqueMode.ON)  # still commissioning: the loop sends nothing
+        if not self.link.lost:  # else the bus link takes the servos over once they answer
+            await self._take_over(proto.TorqueMode.ON)  # still commissioning: the loop is idle
         few = len(self.working) < MIN_WORKING_SEGMENTS
         self.state = State.IMMOBILE if few else State.IDLE
 
@@ -1071,6 +1141,8 @@ class Runtime:
         status = self.report.status(self.snapshot())
         status["commissioning"] = self.commissioning.as_dict()
         status["line"] = None if self.line_check is None else self.line_check.as_dict()
+        status["presses"] = self.executor.press_status(self._started_s)
+        status["torque_left_off"] = {str(k): v for k, v in sorted(self.left_off.items())}
         profile = self.profile
         status["profile"] = {
             "path": str(self.commissioning.profile_file),

@@ -10,6 +10,21 @@ without retries. Each reply updates its servo's reading, and each outcome
 servo was asked and none answered is reported as silent and leaves the segments as they were
 (the bus link counts such cycles). It reads; it does not write goals or judge health.
 
+Temperatures: a press heats a servo, and its temperature must be seen rising. So in the cycles
+between the round robin's, a servo that presses (its current above its segment's grip
+threshold) is read whole instead: the one whose temperature was read longest ago, if that was
+``full_read_every`` cycles ago or more. No cycle reads more than one servo whole, so the longest
+cycle, which the period is made for, is as before. Worst case, with ``N`` servos and
+``full_read_every`` = ``E``: every servo's temperature is read at least every ``E x N`` cycles
+(the round robin: 240 cycles, 15.8 s for 24 servos at the 65.7 ms period of 115200 baud); one
+that keeps pressing, with ``P`` servos pressing, at least every ``max(E, P x E / (E - 1))``
+cycles (24 pressing: 27 cycles, 1.8 s at 65.7 ms; 6 pressing: 10 cycles, 0.66 s). A reply that
+carries the overheat flag (0x80, a lagging indicator) is confirmed at once, in the same cycle,
+by a read of that servo's torque and temperature (and, the first time, its temperature limit
+register), for health to judge (:meth:`HealthMonitor.overheat_due`): that cycle is longer by one
+or two short reads, at most once every ``OVERHEAT_RECONFIRM_CYCLES`` cycles while the flag
+stays.
+
 Host starvation is not a servo fault. A miss is observed as *host-late* (health counts it apart,
 not against the servo) when the host did not keep up while the servo was read: the cycle started
 ``host_late_s`` or more after its deadline (``late_s``, from the loop), or the transaction took
@@ -35,11 +50,13 @@ from collections.abc import Callable, Sequence
 
 import structlog
 
+from controller.bus import requests
 from controller.bus.bus import Bus, ReadOutcome, ReadPlan, Request, Transaction
 from controller.daemon.config import LoopConfig
 from controller.daemon.state import LOGGER
 from controller.robot.health import HealthMonitor
 from controller.robot.segments import Segment, ServoMap
+from wormcore import protocol as proto
 
 log = structlog.get_logger(LOGGER)
 
@@ -54,6 +71,10 @@ HOST_LATE_MIN_S = 0.005
 CONFIRM_WAIT_S = 0.030
 #: The bus's bound on retries (:class:`~controller.bus.bus.BusConfig`).
 _MAX_RETRIES = 10
+#: The read that confirms an overheat flag: the torque (on or off) and the temperature, one
+#: contiguous span (the position and the current come with it).
+OVERHEAT_FIELDS = ("torque_enable", "present_position", "present_current", "present_temperature")
+_TEMPERATURE_LIMIT = proto.REGISTER["temperature_limit"]
 
 
 def host_late_threshold_s(period_s: float | None) -> float:
@@ -92,7 +113,9 @@ class ReadSchedule:
         self._full_read_every = loop.full_read_every
         self.plan = ReadPlan(servo_map.all_ids, fields=loop.read_fields)
         self.full_plan = ReadPlan(servo_map.all_ids, fields=tuple(health_fields))
+        self.overheat_plan = ReadPlan(servo_map.all_ids, fields=OVERHEAT_FIELDS)
         self._full_cursor = 0
+        self._temperature_read_at: dict[int, int] = {}  # servo -> cycle of its last whole read
         self._reading_of = {s.servo_id: s for seg in segments for s in seg.servos}
         self._segment_of = {sid: k for k, group in enumerate(servo_map.ids) for sid in group}
 
@@ -142,14 +165,16 @@ class ReadSchedule:
         confirmed: set[int] = set()  # the servos whose misses a failed confirming read made count
         late_misses: list[int] = []  # the servos whose misses were the host's
         worst_overran_s = -math.inf
+        health = self._health
+        probe = -1  # a failed segment's servos are read only now and then
+        failed_ids = [sid for k in health.failures for sid in self._servo_map.ids[k]]
         whole = -1  # the servo read whole this cycle (temperature, voltage), in place of its read
         every = self._full_read_every
         if every > 0 and cycle % every == 0:
             whole = ids[self._full_cursor % len(ids)]
             self._full_cursor += 1
-        health = self._health
-        probe = -1  # a failed segment's servos are read only now and then
-        failed_ids = [sid for k in health.failures for sid in self._servo_map.ids[k]]
+        elif every > 0:
+            whole = self._pressing_servo(cycle, failed_ids)
         if failed_ids and cycle % FAILED_PROBE_EVERY == 0:
             probe = failed_ids[(cycle // FAILED_PROBE_EVERY) % len(failed_ids)]
         asked = answered = 0
@@ -181,6 +206,10 @@ class ReadSchedule:
                         host_late = False  # silent through the long wait: the servo's
             if self._take(sid, result):
                 answered += 1
+                if sid == whole:
+                    self._temperature_read_at[sid] = cycle
+                if health.overheat_due(sid, int(result.status)):
+                    await self._confirm_overheat(sid, cycle)
                 observed.append((sid, ReadOutcome.OK, int(result.status), False))
             else:
                 observed.append((sid, result.outcome, 0, host_late))
@@ -213,6 +242,53 @@ class ReadSchedule:
             return False
         self._refresh()
         return True
+
+    def _pressing_servo(self, cycle: int, failed_ids: Sequence[int]) -> int:
+        """The servo to read whole this cycle besides the round robin: of those that press (the
+        current above their segment's grip threshold) and whose temperature was read
+        ``full_read_every`` cycles ago or more, the one read longest ago (-1: none)."""
+        best, best_age = -1, self._full_read_every - 1
+        for segment in self._segments:
+            grip = segment.grip
+            threshold = grip.threshold_ma + grip.excess_ma
+            for reading in segment.servos:
+                sid = reading.servo_id
+                if sid in failed_ids or not reading.ok or not reading.current_ma > threshold:
+                    continue
+                age = cycle - self._temperature_read_at.get(sid, -(10**9))
+                if age > best_age:
+                    best, best_age = sid, age
+        return best
+
+    async def _confirm_overheat(self, sid: int, cycle: int) -> None:
+        """A reply of ``sid`` carried the overheat flag: read its torque and temperature now
+        (and its temperature limit, once) for health to judge."""
+        limit = self._health.temperature_limit_c.get(sid)
+        if limit is None:
+            got = await self._bus.transact(
+                requests.read_memory(sid, _TEMPERATURE_LIMIT.address, _TEMPERATURE_LIMIT.size), 1
+            )
+            if got.reply is not None:
+                values = got.values if got.values is not None else got.reply.fields()
+                limit = values.get("temperature_limit")
+        result = await self._bus.transact(self.overheat_plan.request(sid))
+        if result.reply is None:
+            log.info("overheat_unconfirmed", servo=sid, cycle=cycle, error=result.error)
+            return
+        values = result.values if result.values is not None else result.reply.fields()
+        self._reading_of[sid].update(values, int(result.reply.status))
+        self._temperature_read_at[sid] = cycle
+        temperature = values.get("present_temperature", math.nan)
+        torque = values.get("torque_enable")
+        self._health.observe_temperature(sid, temperature, torque, limit)
+        log.info(
+            "overheat_confirm",
+            servo=sid,
+            cycle=cycle,
+            temperature_c=temperature,
+            torque_enable=torque,
+            limit_c=limit,
+        )
 
     def _take(self, sid: int, result: Transaction) -> bool:
         """The reading of ``sid`` from ``result``; True if it answered."""

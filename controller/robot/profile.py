@@ -61,7 +61,7 @@ from typing import Any, Final
 
 import yaml
 
-from controller.robot.segments import ServoMap
+from controller.robot.segments import DEFAULT_GRIP_FRACTION, ServoMap
 from wormcore.cliutil import VERSION
 from wormcore.errors import WormdError
 from wormcore.settings import (
@@ -105,10 +105,6 @@ PROFILE_VERSION: Final = 1
 PROFILE_NAME: Final = "profile.yaml"
 #: The profile file's mode: the daemon writes it, its group may read it.
 PROFILE_MODE: Final = 0o640
-#: The grip current (what a grip presses to) as a fraction of the stall current, unless the
-#: calibration is told otherwise: well clear of the cap (a servo held at stall heats up within
-#: minutes) and still a firm press.
-DEFAULT_GRIP_FRACTION: Final = 0.3
 #: The grip threshold: this fraction of the way from the moving to the holding current.
 GRIP_SENSE_FRACTION: Final = 0.5
 #: The release current: this fraction of the way from the moving to the holding current.

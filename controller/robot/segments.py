@@ -9,7 +9,12 @@ answering servos imply; a servo that did not answer this cycle keeps its last re
 Gripping is sensed as the paper does, from current: a segment grips when the mean current of its
 servos has been above the grip threshold for ``confirm_cycles`` consecutive readings, and stops
 gripping when it falls below the (lower) release current (mA): hysteresis, so a current
-hovering at the threshold does not flicker.
+hovering at the threshold does not flicker. Current alone lies when a segment's servos fight
+each other (they draw current standing in free air), so two more things must hold
+(:class:`GripSensor`): the segment is held short of the goal it was sent (``goal_deg``, set by
+the runtime each cycle) by more than ``GRIP_LAG_DEG`` (a wall stops it; in free air it reaches
+its goal), and the threshold and release count from the segment's own free-air current
+(``excess_ma``: what it draws standing in free air beyond what it should, measured by health).
 
 The ``robot`` and ``grip`` config sections (:class:`RobotConfig`, :class:`GripConfig`) are
 declared here. Nothing here touches the bus: the read schedule feeds the readings in.
@@ -38,6 +43,14 @@ from wormcore.settings import KeyPathError, Section, dotted, show, spec
 SLOT_NAMES: Final[tuple[str, ...]] = tuple(
     f"{side} {joint.upper()}" for side, joint in (slot.split("_") for slot in SERVO_SLOTS)
 )
+
+
+#: The grip current (what a press goes to) as a fraction of the servos' stall current, unless
+#: the config says otherwise (``grip.current_fraction_of_stall``): far from the cap (a servo held
+#: at stall heats toward its cut-out within minutes), still a firm press. A servo at 30 % of its
+#: torque can give this whole press, so its current does not fall short of its siblings' and the
+#: weak verdict cannot find it (at 0.5 it would; EXPERIMENTS.md, section 13).
+DEFAULT_GRIP_FRACTION = 0.3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -249,6 +262,17 @@ class GripConfig(Section):
         default=2,
         metadata=spec("consecutive cycles over the threshold before a grip counts", low=1),
     )
+    current_fraction_of_stall: float = field(
+        default=DEFAULT_GRIP_FRACTION,
+        metadata=spec(
+            "the grip current (what a press goes to) as a fraction of the servos' datasheet "
+            "stall current: without a profile the presses are bounded by it, measured; "
+            "`calibrate press` measures the grip there",
+            low=0.0,
+            low_open=True,
+            high=1.0,
+        ),
+    )
 
     def _check(self) -> None:
         if not self.release_current_ma < self.current_threshold_ma:
@@ -434,14 +458,32 @@ class ServoReading:
         }
 
 
+#: A grip needs the segment held this far short of its goal (segment degrees): a wall stops it
+#: there, while in free air a still segment stands at its goal (within the position loop's
+#: compliance, a fraction of a degree); a press the grip threshold feels is several degrees deep.
+GRIP_LAG_DEG: Final = 1.0
+
+
 @dataclass
 class GripSensor:
-    """Hysteresis on a segment's mean current: gripping or not."""
+    """Hysteresis on a segment's mean current, with the goal it was sent: gripping or not.
+
+    ``goal_deg``: the goal angle the segment was sent this cycle (:meth:`aim`; NaN: not known,
+    and then the current alone decides). The readings of a cycle show the servos as the goal
+    before it left them (the new one has only just gone out), so a grip begins only held short
+    of both, and lasts while held short of either (a goal pulled back inside the wall lets go
+    once it has acted). ``excess_ma``: how much more than it should the segment draws standing
+    in free air (its servos fighting each other), added to the threshold and the release
+    (health measures it, :class:`~controller.robot.health.HealthMonitor`).
+    """
 
     threshold_ma: float
     release_ma: float
     confirm_cycles: int = 2
     gripping: bool = False
+    goal_deg: float = math.nan
+    excess_ma: float = 0.0
+    _goal_before_deg: float = field(default=math.nan, repr=False)
     _over: int = field(default=0, repr=False)
 
     def __post_init__(self) -> None:
@@ -453,14 +495,31 @@ class GripSensor:
         if self.confirm_cycles < 1:
             raise ValueError(f"confirm_cycles must be at least 1, got {self.confirm_cycles}")
 
-    def update(self, current_ma: float) -> bool:
+    def aim(self, goal_deg: float) -> None:
+        """The goal sent to the segment this cycle (NaN: none)."""
+        self._goal_before_deg = self.goal_deg
+        self.goal_deg = goal_deg
+
+    def held_short(self, angle_deg: float, *, of_both: bool = True) -> bool | None:
+        """Is the segment at ``angle_deg`` held short (by a wall) of this cycle's goal and the
+        one before (``of_both``), or of either? None: no goal or angle is known."""
+        goals = [g for g in (self.goal_deg, self._goal_before_deg) if not math.isnan(g)]
+        if not goals or math.isnan(angle_deg):
+            return None
+        goal = min(goals) if of_both else max(goals)
+        return goal - angle_deg > GRIP_LAG_DEG
+
+    def update(self, current_ma: float, angle_deg: float = math.nan) -> bool:
+        """Take a cycle's mean current (and the segment's angle); returns whether it grips."""
         if math.isnan(current_ma):
             return self.gripping  # nothing new: keep the last judgement
+        excess = max(self.excess_ma, 0.0)
         if self.gripping:
-            if current_ma < self.release_ma:
+            held = self.held_short(angle_deg, of_both=False)
+            if current_ma < self.release_ma + excess or held is False:
                 self.gripping = False
                 self._over = 0
-        elif current_ma > self.threshold_ma:
+        elif current_ma > self.threshold_ma + excess and self.held_short(angle_deg) is not False:
             self._over += 1
             if self._over >= self.confirm_cycles:
                 self.gripping = True
@@ -494,7 +553,7 @@ class Segment:
             self.angle_deg = sum(angles) / len(angles)
         currents = [s.current_ma for s in self.servos if s.ok and not math.isnan(s.current_ma)]
         self.current_ma = sum(currents) / len(currents) if currents else math.nan
-        self.grip.update(self.current_ma)
+        self.grip.update(self.current_ma, self.angle_deg)
 
     @property
     def gripping(self) -> bool:

@@ -19,6 +19,15 @@ commands every segment toward its angle in the step. Two kinds of segment:
   its current shows it pressing on a wall on the way (a narrow section), it has arrived too.
 
 The step ends when every segment has arrived or gripped, or after ``step_timeout_s`` (counted).
+
+Presses are bounded by current once the executor has :class:`~controller.robot.press.PressLimits`
+(:meth:`StepExecutor.limit_presses`; the runtime gives it the profile's, or without a profile the
+measured bound): the step's press depths are scaled to the grip current (their ratios kept), a
+segment approaches the wall it expects no deeper than that, and each cycle the servos' currents
+(``update``'s ``currents_ma``) bound every press and back off a hold at stall (see
+:mod:`controller.robot.press`); :meth:`StepExecutor.hold` does the same between steps. Without
+limits the presses are the gait's, as they always were.
+
 The executor is pure: it gets the time and the measurements, and returns goal angles.
 """
 
@@ -28,7 +37,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
+from controller.robot.press import PressEvent, PressLimits, PressRegulator
 from wormcore.gaits import Gait, regressive_wave, two_motion_gait
 
 
@@ -88,6 +99,20 @@ class StepExecutor:
     _last_s: float = 0.0
     done: bool = True
     timed_out: bool = False
+    _press: PressRegulator | None = None
+
+    def limit_presses(self, limits: PressLimits | None) -> None:
+        """Bound the presses by ``limits`` from now on (None: the gait's presses, unbounded);
+        what was learned under the previous limits (caps, walls, spells) is forgotten."""
+        if limits is not None and limits.n_segments != self.n_segments:
+            raise ValueError(
+                f"press limits for {limits.n_segments} segments, the robot has {self.n_segments}"
+            )
+        self._press = None if limits is None else PressRegulator(limits)
+
+    @property
+    def press_limits(self) -> PressLimits | None:
+        return None if self._press is None else self._press.limits
 
     def start(
         self,
@@ -101,30 +126,52 @@ class StepExecutor:
         if len(targets_deg) != self.n_segments:
             raise ValueError(f"a step needs {self.n_segments} angles, got {len(targets_deg)}")
         self._steps = []
-        for k, wanted in enumerate(targets_deg):
+        for wanted in targets_deg:
             target = min(max(float(wanted), s.min_angle_deg), s.max_angle_deg)
-            angle = angles_deg[k]
             grip_target = target >= s.nominal_contact_deg
             depth = max(target - s.nominal_contact_deg, s.min_depth_deg)
-            step = _SegmentStep(target, target, grip_target, depth)
-            if grip_target and gripping[k] and not math.isnan(angle):
+            self._steps.append(_SegmentStep(target, target, grip_target, depth))
+        press = self._press
+        if press is not None:  # the step's presses scaled to the grip current, ratios kept
+            wanted_deg = {
+                k: step.depth_deg
+                for k, step in enumerate(self._steps)
+                if step.gripping_target and k in self.active
+            }
+            for k, depth in press.depths(wanted_deg).items():
+                step = self._steps[k]
+                step.depth_deg = depth
+                step.goal_deg = press.approach_goal_deg(
+                    k, step.target_deg, angles_deg[k], s.nominal_contact_deg
+                )
+        for k, step in enumerate(self._steps):
+            angle = angles_deg[k]
+            if step.gripping_target and gripping[k] and not math.isnan(angle):
                 # already on the wall: press to the new depth at once
                 step.contact_deg = angle
-                step.goal_deg = min(angle + depth, s.max_angle_deg)
+                step.goal_deg = min(angle + step.depth_deg, s.max_angle_deg)
                 step.phase = Phase.GRIPPED
-            self._steps.append(step)
         self._started_s = now_s
         self._last_s = now_s
         self.done = False
         self.timed_out = False
 
     def update(
-        self, now_s: float, angles_deg: Sequence[float], gripping: Sequence[bool]
+        self,
+        now_s: float,
+        angles_deg: Sequence[float],
+        gripping: Sequence[bool],
+        currents_ma: Sequence[Sequence[float]] | None = None,
     ) -> list[float]:
-        """Advance the step with this cycle's measurements; returns the goal angles."""
+        """Advance the step with this cycle's measurements; returns the goal angles.
+
+        ``currents_ma``: per segment, its servos' currents read this cycle (in the order of the
+        press limits' ``servo_ids``; nan: not read); with press limits they bound the presses.
+        """
         s = self.settings
         dt = max(0.0, now_s - self._last_s)
         self._last_s = now_s
+        press = self._press
         for k, step in enumerate(self._steps):
             if k not in self.active:
                 continue
@@ -144,6 +191,8 @@ class StepExecutor:
                         or angle < step.contact_deg - s.tolerance_deg
                     ):
                         step.contact_deg = angle  # found the wall (or it moved in)
+                        if press is not None:
+                            press.found_wall(k, angle)
                     step.goal_deg = min(step.contact_deg + step.depth_deg, s.max_angle_deg)
                     step.phase = Phase.GRIPPED
                 elif step.phase is Phase.GRIPPED:
@@ -151,21 +200,36 @@ class StepExecutor:
                     step.phase = Phase.SEARCHING
                     step.goal_deg = max(step.goal_deg, angle)
                 elif step.phase is Phase.MOVING and (
-                    angle >= step.target_deg - s.tolerance_deg or stalled
+                    angle >= step.goal_deg - s.tolerance_deg or stalled
                 ):
-                    step.phase = Phase.SEARCHING  # there, or stopped short by too light a touch
+                    # there (at its angle, or where it expected the wall), or stopped short by
+                    # too light a touch
+                    step.phase = Phase.SEARCHING
                 if step.phase is Phase.SEARCHING:
                     at_limit = step.goal_deg >= s.max_angle_deg
                     if at_limit and (angle >= s.max_angle_deg - s.tolerance_deg or stalled):
                         step.phase = Phase.ARRIVED  # no wall within reach, or too light a touch
                     else:
                         base = max(step.goal_deg, angle)
-                        step.goal_deg = min(base + s.search_rate_deg_per_s * dt, s.max_angle_deg)
+                        goal = min(base + s.search_rate_deg_per_s * dt, s.max_angle_deg)
+                        if press is not None:  # a touch presses no deeper than the cap
+                            goal = min(goal, max(angle + press.search_lead_deg(k), step.goal_deg))
+                        step.goal_deg = goal
             elif step.phase is Phase.MOVING:
                 # stopped by a wall on the way out (a narrow section), or stopped at all
                 pressing = gripping[k] and step.target_deg > angle + s.tolerance_deg
                 if abs(angle - step.target_deg) <= s.tolerance_deg or pressing or stalled:
                     step.phase = Phase.ARRIVED
+            if press is not None and currents_ma is not None:
+                gripped = step.phase is Phase.GRIPPED
+                base = step.contact_deg if gripped else angle
+                goal = press.bound(
+                    k, now_s, angle, step.goal_deg, base, currents_ma[k], gripped=gripped
+                )
+                if goal != step.goal_deg:
+                    step.goal_deg = goal
+                    if gripped:
+                        step.depth_deg = goal - step.contact_deg
         finished = all(self._steps[k].phase in (Phase.GRIPPED, Phase.ARRIVED) for k in self.active)
         if not self.done and finished:
             self.done = True
@@ -173,6 +237,45 @@ class StepExecutor:
             self.done = True
             self.timed_out = True
         return [step.goal_deg for step in self._steps]
+
+    def hold(
+        self,
+        now_s: float,
+        angles_deg: Sequence[float],
+        gripping: Sequence[bool],
+        currents_ma: Sequence[Sequence[float]],
+        goals_deg: Sequence[float],
+    ) -> list[float]:
+        """Between steps (holding, relearning, idle): ``goals_deg`` (the runtime's) with the
+        presses of the active segments bounded by their currents as in a step (a gripping
+        segment's by the grip current, from its angle on the wall; any by the stall guard).
+        Without press limits, ``goals_deg`` as they are."""
+        goals = list(goals_deg)
+        press = self._press
+        if press is None:
+            return goals
+        for k in self.active:
+            angle = angles_deg[k]
+            if math.isnan(angle) or not math.isfinite(goals[k]):
+                continue
+            goals[k] = press.bound(
+                k, now_s, angle, goals[k], angle, currents_ma[k], gripped=gripping[k]
+            )
+        return goals
+
+    def press_cap_deg(self, k: int) -> float:
+        """How deep past the wall segment ``k`` presses at the grip current, as now known (inf:
+        presses not bounded, or not yet known)."""
+        return math.inf if self._press is None else self._press.cap_deg(k)
+
+    def take_press_events(self) -> list[PressEvent]:
+        """The holds at stall found and backed off since the last call: one per spell, for the
+        log."""
+        return [] if self._press is None else self._press.take_events()
+
+    def press_status(self, started_s: float = 0.0) -> dict[str, Any] | None:
+        """``status``'s ``presses`` (None without press limits); times from ``started_s``."""
+        return None if self._press is None else self._press.as_dict(started_s)
 
     @property
     def goals_deg(self) -> list[float]:

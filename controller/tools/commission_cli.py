@@ -505,8 +505,9 @@ def format_reply(cmd: str, result: Any) -> str:
             if isinstance(age_s, int | float) and math.isfinite(age_s)
             else "age unknown"
         )
-        tail = f"{age}; the profile is {path}" if path else age
-        return f"{text}\n{tail}" if isinstance(text, str) and text else tail
+        if isinstance(text, str) and text:  # the text gives the age already
+            return f"{text}\nthe profile is {path}" if path else text
+        return f"{age}; the profile is {path}" if path else age
     if isinstance(text, str) and text:
         return text.rstrip("\n")
     return statusview.format_result(result)

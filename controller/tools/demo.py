@@ -1,18 +1,36 @@
-"""``make demo``: wormd on the simulated robot, walking, losing a segment, walking on; a report.
+"""``make demo``: wormd on the simulated robot, commissioned, walking, losing a segment, walking on.
 
 Everything is the product as a user runs it: ``wormd --sim`` in its own process (the in-process
 simulated six-segment robot behind the real bus code, with the line's wire time modelled), and
-``wormctl`` commands over the daemon's socket: ``walk``, a few ``status`` reads while it crawls,
-then ``fault inject`` kills a middle segment's servos (the simulator's fault injection): the
-daemon detects it, makes the segment passive, learns a gait over the five that work and walks on;
-then ``stop`` (finish the step, hold by gripping) and SIGTERM for the daemon's safe stop, and a
-table of the figures. The demo exits 0 when the daemon started, the robot crawled forward before
-and after the fault, and the daemon stopped cleanly.
+``wormctl`` commands over the daemon's socket. First the robot is commissioned as the README's
+guide does it: ``commission``, ``scan`` (every servo's model and ROM settings), ``calibrate
+zero`` (the offsets and signs), ``calibrate press`` (each segment out to the wall and back: the
+currents and the contact angles), ``selftest`` (a pass/fail table), ``commission --done``; so
+the profile the daemon walks by comes from the same commands as on the robot, not from the
+simulator's constants. Each runs with ``--yes`` (nobody is there to confirm; a command whose
+input is not a terminal asks nothing anyway) and in the simulator's time, which is the wall's
+here: the calibration and the self-test take about a minute together.
+
+``calibrate zero`` asks a person to hold the links straight once torque is off; ``wormd --sim``
+has no simulator control socket, so there are no hands. There is no need of them: the simulated
+robot starts with every segment straight (0 deg), the daemon holds it so until ``calibrate
+zero``, and a segment without torque stays where it is, so the positions read right after torque
+goes off are those of straight links (the offsets it prints are 0.00, and the demo fails if the
+profile says otherwise). On the robot a person, or a jig, holds them.
+
+Then ``walk``, a few ``status`` reads while it crawls, then ``fault inject`` kills a middle
+segment's servos (the simulator's fault injection): the daemon detects it, makes the segment
+passive, learns a gait over the five that work and walks on; then ``stop`` (finish the step,
+hold by gripping) and SIGTERM for the daemon's safe stop, and a table of the figures. The demo
+exits 0 when the daemon started, the scan found every servo, the self-test passed, the robot
+crawled forward before and after the fault, and the daemon stopped cleanly. ``--no-commission``
+walks at once, without a profile (the in-process simulator needs none), a minute sooner.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
@@ -27,16 +45,68 @@ from controller.tools.wormctl import request_sync, wait_for_daemon
 from wormcore.cliutil import OneLineParser
 
 STARTUP_TIMEOUT_S = 30.0
+#: wormctl's commissioning commands, in the order of the README's guide.
+COMMISSIONING: tuple[tuple[str, ...], ...] = (
+    ("commission",),
+    ("scan", "--json"),  # its table printed from the reply, and whether it found every servo
+    ("calibrate", "zero", "--yes"),
+    ("calibrate", "press", "--yes"),
+    ("selftest", "--yes"),
+    ("commission", "--done"),
+)
+#: A commissioning command's longest wait (the press calibration: about 30 s of the simulator's
+#: time, which is the wall's).
+COMMISSION_TIMEOUT_S = 180.0
+#: The zero calibration of links that lay straight reads offsets this small (servo degrees).
+STRAIGHT_DEG = 0.5
 
 
-def _wormctl(socket: Path, *args: str) -> subprocess.CompletedProcess[str]:
+def _wormctl(socket: Path, *args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "controller.tools.wormctl", "--socket", str(socket), *args],
         capture_output=True,
         text=True,
         check=False,
-        timeout=30,
+        timeout=timeout_s,
     )
+
+
+def _commission(socket: Path) -> dict[str, Any] | None:
+    """The commissioning commands through wormctl, each printed as it answers; what the demo
+    reports of them, or None when one failed (its message printed)."""
+    started = time.monotonic()
+    for args in COMMISSIONING:
+        shown = [a for a in args if a != "--json"]
+        print(f"$ wormctl {' '.join(shown)}")
+        done = _wormctl(socket, *args, timeout_s=COMMISSION_TIMEOUT_S)
+        if done.returncode != 0:
+            print((done.stdout + done.stderr).rstrip())
+            return None
+        if "--json" not in args:
+            print(done.stdout.rstrip())
+            continue
+        scan = json.loads(done.stdout)["result"]
+        print(scan["text"].rstrip())
+        if not scan["found_all"]:
+            print(f"  the scan did not find every servo: missing {scan['missing']}")
+            return None
+    reply = request_sync(socket, "profile", timeout_s=5.0)
+    if not reply.get("ok"):
+        print(f"  no profile after commissioning: {reply.get('error')}")
+        return None
+    profile = reply["result"]["profile"]
+    offsets = [abs(float(s["offset_deg"])) for s in profile["servos"]]
+    if max(offsets) > STRAIGHT_DEG:
+        print(
+            f"  calibrate zero read offsets up to {max(offsets):.2f} deg: the simulated links "
+            "did not lie straight, so the profile is wrong"
+        )
+        return None
+    return {
+        "servos": len(offsets),
+        "commissioning_s": time.monotonic() - started,
+        "press_calibrated": profile["press_calibrated"],
+    }
 
 
 def _status(socket: Path) -> dict[str, Any]:
@@ -71,7 +141,9 @@ def _speed(first: dict[str, Any], last: dict[str, Any], elapsed_s: float) -> flo
     return moved / elapsed_s if elapsed_s > 0 else 0.0
 
 
-def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
+def run(
+    seconds: float, gait: str | None, fault_segment: int | None, commission: bool = True
+) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="wormd-demo-", dir="/tmp"))
     socket = workdir / "wormd.sock"
     log_path = workdir / "wormd.log"
@@ -93,6 +165,11 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
         )
         try:
             wait_for_daemon(socket, daemon, STARTUP_TIMEOUT_S)
+            if commission:
+                commissioned = _commission(socket)
+                if commissioned is None:
+                    return 1
+                figures.update(commissioned)
             walk_args = ["walk"] + ([gait] if gait else [])
             print(f"$ wormctl {' '.join(walk_args)}")
             done = _wormctl(socket, *walk_args)
@@ -115,10 +192,11 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
                     now = _status(socket)
                     if detected is None and now["failures"]:
                         detected = now["failures"][0]
+                        # seconds, not cycles: status's loop.cycles counts the idle cycles
+                        # of commissioning, which a verdict's cycle does not
                         print(
                             f"  detected: segment {detected['segment']}: {detected['reason']}"
-                            f" ({detected['cycle'] - before['loop']['cycles']} cycles after the"
-                            " last status before the fault)"
+                            f" (seen {time.monotonic() - injected_at:.1f} s after the injection)"
                         )
                     if detected is not None and now["state"] == "walking":
                         walking_again = time.monotonic() - injected_at
@@ -167,6 +245,11 @@ def run(seconds: float, gait: str | None, fault_segment: int | None) -> int:
     odometry = end["odometry_mm"] - start["odometry_mm"]
     loop = end["loop"]
     print()
+    if "commissioning_s" in figures:
+        print(
+            f"{'commissioned':34s} {figures['servos']} servos, scan and self-test passed, in "
+            f"{figures['commissioning_s']:.1f} s"
+        )
     print(f"{'walked (true position)':34s} {distance:8.1f} mm")
     error = f"{100 * (odometry - distance) / distance:+.1f} %" if distance else "-"
     print(f"{'odometry said':34s} {odometry:8.1f} mm ({error})")
@@ -206,12 +289,19 @@ def main(argv: list[str] | None = None) -> int:
         default=2,
         help="the segment whose servos die part way (default 2; -1: no fault)",
     )
+    parser.add_argument(
+        "--no-commission",
+        action="store_true",
+        help="walk at once, without the minute of commissioning (no profile: the simulator's "
+        "servos as the onboard model says)",
+    )
     args = parser.parse_args(argv)
     if not args.seconds > 0:
         parser.error("--seconds must be positive")
     print("wormd demo: the simulated six-segment robot in its 250 mm channel")
     try:
-        return run(args.seconds, args.gait, None if args.fault_segment < 0 else args.fault_segment)
+        fault_segment = None if args.fault_segment < 0 else args.fault_segment
+        return run(args.seconds, args.gait, fault_segment, commission=not args.no_commission)
     except (RuntimeError, OSError, subprocess.TimeoutExpired) as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 1

@@ -74,6 +74,7 @@ _STATUS_KEYS: Final = frozenset(
         "commissioning",
         "line",
         "profile",
+        "torque_left_off",
     }
 )
 
@@ -154,6 +155,12 @@ def _bring_up_lines(status: Any) -> list[str]:
             )
         if profile.get("problem"):
             lines.append(f"profile: {_cell(profile.get('problem'))}")
+    left_off = _get(status, "torque_left_off")
+    if isinstance(left_off, dict) and left_off:
+        lines.append(
+            "torque left off: "
+            + "; ".join(f"servo {sid}: {_cell(why)}" for sid, why in left_off.items())
+        )
     line = _get(status, "line")
     if isinstance(line, dict):
         if line.get("diagnosis"):

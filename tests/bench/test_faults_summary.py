@@ -207,3 +207,30 @@ def test_no_relearning_measured_is_no_target_met():
 def test_the_cold_resume_target(resume_s, met):
     report = faults.summarise({"dead-middle": result([detection()], [2], resume_s=resume_s)}, {})
     assert target(report, "resume_s_max_cold") is met
+
+
+def test_the_commissioning_of_every_run_is_counted():
+    def commissioned(found_all: bool, passed: bool, calibrated_for: str, wall_s: float):
+        record = {
+            "scan_found_all": found_all,
+            "selftest_passed": passed,
+            "wall_s": wall_s,
+            "profile": {"calibrated_for": calibrated_for, "cached": True},
+        }
+        return result() | {"commissioning": record}
+
+    report = faults.summarise(
+        {
+            "dead-middle": commissioned(True, True, "broken-link-head", 1.4),
+            "refine-wider-pipe": commissioned(True, False, "refine-wider-pipe", 1.6),
+            "uncommissioned": result() | {"commissioning": None},
+        },
+        {"dead-middle+1": commissioned(False, True, "broken-link-head", 2.1)},
+    )
+    assert report["commissioning"] == {
+        "runs": 3,
+        "scan_found_all": 2,
+        "selftest_passed": 2,
+        "calibrated_for": ["broken-link-head", "refine-wider-pipe"],
+        "wall_s_max": 2.1,
+    }

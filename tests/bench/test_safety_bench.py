@@ -11,6 +11,7 @@ wrong, a bomb under the caps loads, so the real one is refused for its size alon
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import zipfile
@@ -19,6 +20,7 @@ from typing import Any
 
 import pytest
 
+from bench import _safety_daemon as wd
 from bench import _safety_files as files
 from bench import safety
 from learning.store import MAX_FILE_BYTES, MAX_MEMBER_BYTES, PolicyFileError, load
@@ -314,3 +316,14 @@ def test_the_quick_run_prints_one_json_object_with_every_key() -> None:
     assert isinstance(out["daemon_peak_rss_bytes_with_hostile_files"], int)
     assert out["watchdog_pings"] >= 1 and out["control_period_ms"] > 0
     assert "[race]" in done.stderr  # progress goes to stderr
+
+
+@pytest.mark.timeout(90)
+def test_wormd_on_a_pty_walks_with_its_profile_and_the_helper_turns_torque_off() -> None:
+    # the run --quick skips: wormd on a wormsim --pty terminal (a real port to it: it walks only
+    # with the robot's profile, made by the real calibrations), SIGKILLed, then the helper
+    record = safety.exit_killed(signal.SIGKILL, wd.KILLED)
+    assert record["exit_status"] == -signal.SIGKILL
+    assert record["torque_on_before_helper"] == 24  # it walked: what wormd left on
+    assert record["helper_exit_status"] == 0 and record["torque_on"] is False
+    assert record["servos_not_off"] == 0

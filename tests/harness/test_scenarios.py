@@ -24,12 +24,95 @@ def workdir():
     shutil.rmtree(path, ignore_errors=True)
 
 
+#: The profiles calibrated by these tests' runs (one calibration run per kind of robot), as one
+#: harness run shares them.
+PROFILES = scenario.ProfileCache()
+
+
 def run(name: str, workdir: Path) -> dict[str, Any]:
     loaded = scenario.load_scenario_file(SCENARIOS / f"{name}.yaml")
     # the wall-time target (resume_s_max: it includes the learning worker's time) belongs to the
     # benchmark, bench/faults.py; the tests check what the shared clock makes deterministic
     loaded["expect"].pop("resume_s_max", None)
-    return scenario.run_scenario(loaded, workdir, workdir / "state")
+    return scenario.run_scenario(loaded, workdir, workdir / "state", PROFILES)
+
+
+def inline(tmp: Path, **data: Any) -> dict[str, Any]:
+    """A scenario written as a file and loaded as the harness loads one."""
+    path = tmp / f"{data['name']}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return scenario.load_scenario_file(path)
+
+
+#: Servos whose shafts' zeros are off (servo degrees): only the calibration can know them.
+ZERO_OFFSETS = {6: 4.0, 11: -5.0}
+
+
+@pytest.mark.timeout(150)
+def test_a_scenario_is_commissioned_before_it_walks_and_the_next_of_its_kind_reuses_the_profile(
+    workdir,
+):
+    world = {"servos": {sid: {"zero_offset_deg": off} for sid, off in ZERO_OFFSETS.items()}}
+    profiles = scenario.ProfileCache()
+    first, second = (
+        inline(workdir, name=name, duration_s=3.0, world=world, expect={"detected_segments": []})
+        for name in ("offsets-a", "offsets-b")
+    )
+    one = scenario.run_scenario(first, workdir / "a", workdir / "a" / "state", profiles)
+    two = scenario.run_scenario(second, workdir / "b", workdir / "b" / "state", profiles)
+    assert one["passed"], one["failed_expectations"]
+    assert two["passed"], two["failed_expectations"]
+    for result, state in ((one, workdir / "a" / "state"), (two, workdir / "b" / "state")):
+        assert (state / "profile.yaml").exists()
+        commissioned = result["commissioning"]
+        assert commissioned["scan_found_all"] is True and commissioned["scan_missing"] == []
+        assert commissioned["selftest_passed"] is True and commissioned["selftest_failed"] == []
+        assert commissioned["state"] == "idle"
+        # the self-test's goal packets moved the simulator's clock; the walk's starts after
+        assert commissioned["sim_s"] > 5.0
+        profile = commissioned["profile"]
+        assert profile["calibrated_for"] == "offsets-a"
+        assert profile["calibration_scan_found_all"] and profile["calibration_selftest_passed"]
+        assert profile["calibration_straightened"] == list(range(6))  # the hands held them
+        offsets = profile["calibration"]["zero"]["offsets_deg"]
+        for sid, offset in ZERO_OFFSETS.items():
+            assert offsets[str(sid)] == pytest.approx(offset, abs=0.5), sid
+    assert one["commissioning"]["profile"]["cached"] is False
+    assert two["commissioning"]["profile"]["cached"] is True
+    assert len(profiles) == 1
+    # the same robot, the same walk: the figures do not depend on which run had it calibrated
+    for key in ("speed_before_mm_per_s", "speed_overall_mm_per_s", "detections"):
+        assert one[key] == two[key], key
+
+
+@pytest.mark.timeout(150)
+def test_a_fault_at_a_time_counts_from_the_walk_whether_commissioned_or_not(workdir):
+    # dead at 2.5 s of walking: the commissioned robot's simulator has run the self-test's
+    # seconds before the walk, the uncommissioned one's none; the fault begins, and its verdict
+    # (three silent cycles) comes, at the same cycle of the walk (the gaits' steps may differ:
+    # only one of them walks by a profile)
+    data = {
+        "duration_s": 4.0,
+        "relearn": {"enabled": False},
+        "faults": [{"kind": "dead", "segment": 3, "at_s": 2.5}],
+        "expect": {"detected_segments": [3], "detect_cycles_max": 3},
+    }
+    commissioned = inline(workdir, name="dead-commissioned", **data)
+    bare = inline(workdir, name="dead-bare", commission=False, **data)
+    with_it = scenario.run_scenario(commissioned, workdir / "c", workdir / "c" / "state", PROFILES)
+    without = scenario.run_scenario(bare, workdir / "n", workdir / "n" / "state", PROFILES)
+    assert with_it["passed"], with_it["failed_expectations"]
+    assert without["passed"], without["failed_expectations"]
+    assert without["commissioning"] is None and with_it["commissioning"]["sim_s"] > 5.0
+    (fault,) = with_it["faults"]
+    period = with_it["period_s"]
+    assert fault["onset_cycle"] == round(2.5 / period) == without["faults"][0]["onset_cycle"]
+    (detection,) = with_it["detections"]
+    (bare_detection,) = without["detections"]
+    for key in ("segment", "kind", "cycle", "latency_cycles", "early"):
+        assert detection[key] == bare_detection[key], key
+    assert not detection["early"] and 0 <= detection["latency_cycles"] <= 3
+    assert with_it["speed_before_mm_per_s"] > 50.0  # the report is the walk's, from its start
 
 
 @pytest.mark.timeout(120)
@@ -78,7 +161,7 @@ def test_a_fault_at_a_gait_step_starts_in_the_cycle_that_step_begins(workdir):
     loaded["relearn"] = {"enabled": False}
     for key in ("resume_s_max", "speed_after_mm_per_s_min"):
         loaded["expect"].pop(key)
-    result = scenario.run_scenario(loaded, workdir, workdir / "state")
+    result = scenario.run_scenario(loaded, workdir, workdir / "state", PROFILES)
     assert result["passed"], result["failed_expectations"]
     (fault,) = result["faults"]
     assert fault["at_step"] == 10 and fault["state"] == "injected"
@@ -86,7 +169,8 @@ def test_a_fault_at_a_gait_step_starts_in_the_cycle_that_step_begins(workdir):
     assert fault["onset_s"] == pytest.approx(fault["onset_cycle"] * period)
     # the daemon handed it over between two goal packets, in the cycle step 10 began: the
     # simulator's lockstep clock read a whole number of periods, one per goal packet since the
-    # start (the torque-on write before the first cycle does not move it)
+    # walk's start (the torque-on write before the first cycle does not move it; the
+    # commissioning's goal packets before the walk are taken off: commissioning.sim_s)
     assert fault["sim_at_s"] / period == pytest.approx(fault["onset_cycle"], abs=1e-6)
     (detection,) = result["detections"]
     assert detection["segment"] == 2 and 0 <= detection["latency_cycles"] <= 3
@@ -208,6 +292,43 @@ def test_a_bad_scenario_names_its_key(tmp_path):
     path.write_text("expect: {detected: [1]}\n")
     with pytest.raises(ConfigError, match="unknown expect key 'detected'"):
         scenario.load_scenario_file(path)
+    path.write_text("commission: maybe\n")
+    with pytest.raises(ConfigError, match="commission: expected true or false, got 'maybe'"):
+        scenario.load_scenario_file(path)
+
+
+def test_a_robot_that_did_not_commission_fails_its_scenario():
+    commissioned = {
+        "scan_found_all": False,
+        "scan_missing": [10],
+        "scan_unexpected": [],
+        "selftest_passed": False,
+        "selftest_failed": [2],
+    }
+    result = {
+        "detections": [],
+        "segments_named": [],
+        "state": "holding",
+        "false_positives": 0,
+        "daemon_exit_status": 0,
+    }
+    assert scenario.check({}, result | {"commissioning": commissioned}) == [
+        "the scan did not find every servo (missing [10], unexpected [])",
+        "the self-test failed (segments [2])",
+    ]
+    good = commissioned | {"scan_found_all": True, "selftest_passed": True}
+    assert scenario.check({}, result | {"commissioning": good}) == []
+    assert scenario.check({}, result | {"commissioning": None}) == []
+
+
+def test_the_simulators_report_is_moved_onto_the_walks_clock():
+    period = 0.05
+    # 100 periods of commissioning before the daemon's cycle 1 (the walk's clock's first)
+    positions = [{"t_s": (i + 100) * period, "x_mm": float(i)} for i in range(-5, 20)]
+    moved = scenario.on_walk_clock(positions, 100 * period - period, period)
+    assert moved[0]["t_s"] == pytest.approx(period) and moved[0]["x_mm"] == 0.0
+    assert [round(p["t_s"] / period) for p in moved] == list(range(1, 21))
+    assert scenario.on_walk_clock(positions[5:], 0.0, period) == positions[5:]
 
 
 def test_expectations_are_checked():

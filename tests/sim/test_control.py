@@ -29,6 +29,7 @@ from sim.faults import Fault, FaultKind
 from sim.robot import SimRobot
 from tests.processes import wormsim_command
 from wormcore import protocol as p
+from wormcore.layout import DEFAULT_CALIBRATION
 from wormcore.params import RobotParams
 from wormcore.wire import MAX_LINE_BYTES
 
@@ -79,6 +80,39 @@ def test_inject_clear_and_list():
     assert robot.active_faults() == [] and robot.pending_faults() == []
 
 
+def _drive_both(robot: SimRobot, clock: ManualClock, angle_deg: float) -> None:
+    """Torque on, both segments driven to ``angle_deg`` (servo degrees as the layout maps)."""
+    robot.handle(p.write_register(p.BROADCAST_ID, "torque_enable", p.TorqueMode.ON))
+    goals = {
+        sid: calibration.servo_deg(angle_deg)
+        for segment in robot.servo_ids
+        for sid, calibration in zip(segment, DEFAULT_CALIBRATION, strict=True)
+    }
+    robot.handle(p.goal_positions(goals))
+    clock.advance(2.0)
+    robot.advance_to(clock.now())
+
+
+def test_straighten_puts_the_limp_segments_straight_and_leaves_the_driven_ones():
+    robot, clock = make_robot()
+    _drive_both(robot, clock, 40.0)
+    assert robot.segment_angles_deg == pytest.approx((40.0, 40.0), abs=0.5)
+    for sid in robot.servo_ids[1]:  # segment 1 limp, as calibrate zero's first stage leaves it
+        robot.handle(p.write_register(sid, "torque_enable", p.TorqueMode.OFF))
+    reply = ask(robot, {"id": 5, "cmd": "straighten"})
+    assert reply == {"id": 5, "ok": True, "result": {"placed": [1], "t_s": 2.0}}
+    assert robot.segment_angles_deg == pytest.approx((40.0, 0.0), abs=0.5)
+    # the servos read where the hands put the links
+    for sid, calibration in zip(robot.servo_ids[1], DEFAULT_CALIBRATION, strict=True):
+        state = p.decode_present(
+            p.decode_reply(robot.handle(p.read_block(sid, p.ReplySelect.PRESENT)))
+        )
+        assert state.position_deg == pytest.approx(calibration.servo_deg(0.0), abs=0.5)
+    assert ask(robot, {"cmd": "straighten", "angle_deg": 20})["result"]["placed"] == [1]
+    assert robot.segment_angles_deg[1] == pytest.approx(20.0, abs=0.5)
+    assert robot.clock_s == 2.0  # hands do not move the clock
+
+
 @pytest.mark.parametrize(
     ("line", "code", "message"),
     [
@@ -114,6 +148,14 @@ def test_inject_clear_and_list():
         (b'{"id": 7, "cmd": "clear", "servo": 42}', "bad_request", "no servo with ID 42"),
         (b'{"id": 7, "cmd": "clear", "line": 1}', "bad_request", "line: expected true or false"),
         (b'{"id": 7, "cmd": "clear", "servo": 1, "segment": 0}', "bad_request", "not both"),
+        (
+            b'{"id": 7, "cmd": "straighten", "angle_deg": "flat"}',
+            "bad_request",
+            "angle_deg: expected a number of degrees, got 'flat'",
+        ),
+        (b'{"id": 7, "cmd": "straighten", "angle_deg": NaN}', "bad_request", "got nan"),
+        (b'{"id": 7, "cmd": "straighten", "segment": 1}', "bad_request", "unknown key 'segment'"),
+        (b'{"id": 7, "cmd": "bend"}', "unknown_command", "(commands: inject, clear, faults, st"),
     ],
 )
 def test_a_bad_request_gets_an_error_and_changes_nothing(line, code, message):
@@ -195,6 +237,9 @@ def test_inject_and_clear_through_the_socket_of_a_running_simulator(processes, s
             "result": {"cleared": 1},
         }
         assert answers(port, 1)
+        # the hands: the servos have no torque at power-on, so every segment is placed
+        straightened = client.ask(id=3, cmd="straighten")
+        assert straightened["ok"] and straightened["result"]["placed"] == [0]
         # a line beyond the limit: an error, that connection closed, the simulator serving on
         client.file.write(b"x" * (MAX_LINE_BYTES + 10))
         client.file.flush()

@@ -153,3 +153,53 @@ async def test_a_dead_servo_is_named_by_the_scan_and_fails_its_selftest(short_di
         assert test["passed"] is False
         failed = [s for s in test["segments"] if not s["passed"]]
         assert [s["segment"] for s in failed] == [2], test["text"]
+
+
+async def test_servos_at_another_baud_are_moved_back_through_commissioning(short_dir):
+    """The line check's advice for a wrong baud works: commission, `baud`, done, and the bus
+    link takes the servos over once they answer at the configured rate."""
+    robot = SimRobot(
+        RobotParams(course=Course(wall_width_mm=250.0)),
+        baud=460_800,
+        world=World(servo_baud=115_200),
+    )
+    config = make_config(  # bus.baud 460800; the real clock: a silent cycle takes its time
+        short_dir, "cm-baud", loop={"period_s": 0.5}, bus={"reconnect_interval_s": 0.2}
+    )
+    async with running(config, robot) as (path, _task):
+        status = await call(path, "status")
+        assert "answer at 115200 baud" in status["line"]["diagnosis"]
+        for _ in range(400):
+            status = await call(path, "status")
+            if status["bus"]["lost"]:
+                break
+            await asyncio.sleep(0.01)
+        assert status["bus"]["lost"] is True
+        await call(path, "commission", action="enter")
+        moved = await call(path, "baud", baud=460_800)
+        assert "text" in moved
+        assert all(s.listen_baud == 460_800 for s in robot.servos)
+        await call(path, "commission", action="done")
+        for _ in range(600):
+            status = await call(path, "status")
+            if not status["bus"]["lost"]:
+                break
+            await asyncio.sleep(0.01)
+        assert status["bus"]["lost"] is False, status["bus"]
+        assert status["state"] == "idle"
+        assert all(s.torque_mode.name == "ON" for s in robot.servos)
+
+
+async def test_a_servo_the_torque_on_leaves_off_is_in_status(short_dir):
+    robot = SimRobot(RobotParams(course=Course(wall_width_mm=250.0)), lockstep_s=0.03)
+    robot.inject(Fault(kind=FaultKind.DEAD, servo=7))
+    config = make_config(short_dir, "cm-left-off", loop={"clock": "lockstep"})
+    async with running(config, robot) as (path, _task):
+        for _ in range(400):  # status answers while the take-over is still under way
+            status = await call(path, "status")
+            if status["loop"]["cycles"] >= 1:
+                break
+            await asyncio.sleep(0.01)
+        assert status["torque_left_off"] == {"7": "no answer"}
+        assert robot.servo(7).torque_mode.name == "OFF"
+        assert all(s.torque_mode.name == "ON" for s in robot.servos if s.servo_id != 7)

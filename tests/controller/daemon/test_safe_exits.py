@@ -96,10 +96,10 @@ async def test_an_exception_in_the_loop_turns_torque_off_and_exits_1(short_dir, 
     original = Runtime._advance
     armed = asyncio.Event()
 
-    def advance(self, now_s, angles, grips):
+    def advance(self, now_s, angles, grips, currents):
         if armed.is_set():
             raise ValueError("cannot convert float NaN to integer")  # a bug, as once seen
-        original(self, now_s, angles, grips)
+        original(self, now_s, angles, grips, currents)
 
     monkeypatch.setattr(Runtime, "_advance", advance)
     register_robot(name, robot)
@@ -130,8 +130,8 @@ async def test_a_goal_that_is_not_finite_is_never_sent(short_dir, monkeypatch):
     original = Runtime._advance
     armed = asyncio.Event()
 
-    def advance(self, now_s, angles, grips):
-        original(self, now_s, angles, grips)
+    def advance(self, now_s, angles, grips, currents):
+        original(self, now_s, angles, grips, currents)
         if armed.is_set() and self.goal_angles is not None:
             self.goal_angles[2] = math.nan  # a bug upstream of the bus
 

@@ -6,7 +6,13 @@ import math
 
 import pytest
 
-from controller.robot.segments import GripSensor, ServoMap, ServoReading, make_segments
+from controller.robot.segments import (
+    GRIP_LAG_DEG,
+    GripSensor,
+    ServoMap,
+    ServoReading,
+    make_segments,
+)
 from wormcore.layout import DEFAULT_CALIBRATION
 
 
@@ -93,3 +99,43 @@ def test_a_reading_reports_unknowns_as_null():
     report = reading.as_dict()
     assert report["position_deg"] == 12.35 and report["temperature_c"] == 31.0
     assert report["current_ma"] is None and report["flags"] == 0x80 and report["ok"]
+
+
+def test_a_segment_at_its_goal_does_not_grip_whatever_its_servos_draw():
+    # servos fighting each other draw current standing in free air: no wall holds the segment
+    grip = GripSensor(threshold_ma=250.0, release_ma=180.0, confirm_cycles=2)
+    for _ in range(5):
+        grip.aim(40.0)
+        assert not grip.update(345.0, 40.0)
+    grip.aim(100.0)  # driven out; the wall stops it at 74 deg
+    assert not grip.update(900.0, 74.0)  # the goal before it (40) is not beyond the wall yet
+    grip.aim(100.0)
+    assert not grip.update(900.0, 74.0)  # one reading held short of both: not yet confirmed
+    grip.aim(100.0)
+    assert grip.update(1700.0, 74.0)
+    grip.aim(0.0)  # pulled back: the readings still show the press the goal before made
+    assert grip.update(1700.0, 74.0)
+    grip.aim(0.0)
+    assert not grip.update(475.0, 74.0)  # let go: no goal beyond the angle any more
+
+
+def test_the_grip_threshold_counts_from_the_free_air_excess():
+    grip = GripSensor(threshold_ma=250.0, release_ma=180.0, confirm_cycles=1, excess_ma=300.0)
+    grip.aim(100.0)
+    assert not grip.update(450.0, 42.0)  # moving out, drawing its 300 mA more: no grip
+    grip.aim(100.0)
+    assert grip.update(1151.0, 74.0)  # at the wall
+    grip.aim(100.0)
+    assert grip.update(500.0, 74.0)  # above its release (180 + 300)
+    grip.aim(100.0)
+    assert not grip.update(470.0, 74.0)
+
+
+def test_a_grip_needs_a_goal_beyond_the_wall_by_more_than_the_lag():
+    grip = GripSensor(threshold_ma=250.0, release_ma=180.0, confirm_cycles=1)
+    grip.aim(74.0 + GRIP_LAG_DEG / 2)
+    grip.aim(74.0 + GRIP_LAG_DEG / 2)
+    assert grip.held_short(74.0) is False and not grip.update(900.0, 74.0)
+    grip.aim(math.nan)
+    grip.aim(math.nan)
+    assert grip.held_short(74.0) is None and grip.update(900.0, 74.0)  # no goal: current alone

@@ -9,10 +9,11 @@ import pytest
 from controller.tools import demo
 
 
-@pytest.mark.timeout(120)
-def test_demo_walks_loses_a_segment_walks_on_and_stops_the_daemon(capsys):
+@pytest.mark.timeout(240)
+def test_demo_commissions_walks_loses_a_segment_walks_on_and_stops_the_daemon(capsys):
     assert demo.main(["--seconds", "3"]) == 0
     out = capsys.readouterr().out
+    assert "$ wormctl scan" in out and "$ wormctl selftest --yes" in out
     assert "$ wormctl walk" in out and "$ wormctl stop" in out
     assert "$ wormctl fault inject 2 dead --segment" in out
     # a dead segment shows as no reply, or (commanded to contract first) as not moving
@@ -27,7 +28,7 @@ def test_demo_walks_loses_a_segment_walks_on_and_stops_the_daemon(capsys):
 
 @pytest.mark.timeout(60)
 def test_demo_without_the_fault(capsys):
-    assert demo.main(["--seconds", "2", "--fault-segment", "-1"]) == 0
+    assert demo.main(["--seconds", "2", "--fault-segment", "-1", "--no-commission"]) == 0
     out = capsys.readouterr().out
     assert "fault inject" not in out and "wormd stopped with exit status 0" in out
 

@@ -296,7 +296,7 @@ def test_the_register_and_baud_errors_list_the_choices(
         (["selftest"], SELFTEST_TEXT),
         (
             ["profile"],
-            f"{PROFILE_TEXT}\nmeasured 3 h ago; the profile is /var/lib/wormd/profile.yaml",
+            f"{PROFILE_TEXT}\nthe profile is /var/lib/wormd/profile.yaml",
         ),
         # no text: key: value lines, as wormctl prints any result
         (
