@@ -286,7 +286,6 @@ class _SegmentEvidence:
     last_s: float = math.nan  # when it was last judged
     speed_deg_per_s: float = 0.0  # the fastest it was seen to move
     setpoint_deg: float = math.nan  # where its servos' setpoints are, at that speed (estimated)
-    arrived_cycles: int = 0  # cycles in a row the setpoints had reached the goal
 
 
 @dataclass(frozen=True)
@@ -623,8 +622,8 @@ class HealthMonitor:
         """Follow where the segment's servos' setpoints are: toward the goal in force since the
         last cycle, at the fastest speed the segment was seen to move (a servo's setpoint slews
         at its speed limit; the segment never moves faster than its setpoints, so the estimate
-        arrives late, never early). True when the setpoints had reached the goal a cycle ago
-        already: the currents read now are those of the goal, not of a slew."""
+        arrives late, never early). True when the setpoints have reached the goal by now: the
+        currents read now are those of the goal, not of a slew."""
         dt = now_s - seg_ev.last_s
         goal = seg_ev.last_goal_deg  # the goal that acted until these readings
         if dt > 0 and not math.isnan(angle_deg) and not math.isnan(seg_ev.last_deg):
@@ -632,13 +631,10 @@ class HealthMonitor:
             seg_ev.speed_deg_per_s = max(seg_ev.speed_deg_per_s, speed)
         if math.isnan(goal) or math.isnan(seg_ev.setpoint_deg) or not dt > 0:
             seg_ev.setpoint_deg = angle_deg  # not known: no further than the angle
-            seg_ev.arrived_cycles = 0
             return False
         step = seg_ev.speed_deg_per_s * dt
         seg_ev.setpoint_deg += min(max(goal - seg_ev.setpoint_deg, -step), step)
-        there = abs(goal - seg_ev.setpoint_deg) < GOAL_STEADY_DEG
-        seg_ev.arrived_cycles = seg_ev.arrived_cycles + 1 if there else 0
-        return seg_ev.arrived_cycles >= 2
+        return abs(goal - seg_ev.setpoint_deg) < GOAL_STEADY_DEG
 
     def _replies(self, k: int, segment: Segment, suspect: list[str]) -> Failure | None:
         """The verdicts of the replies and their flags (a failure, or suspect reasons)."""

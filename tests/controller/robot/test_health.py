@@ -14,7 +14,8 @@ from controller.robot.segments import ServoMap, make_segments
 
 
 class Robot:
-    """Two segments of four servos fed by hand, and their monitor."""
+    """Three segments of four servos fed by hand, and their monitor (``period_s``: the time a
+    cycle takes; 0: the clock stands, as if nothing moved between the cycles)."""
 
     def __init__(self, **settings):
         self.map = ServoMap.default(3)
@@ -25,6 +26,8 @@ class Robot:
         self.positions: dict[int, float] = {}
         self.outcomes = dict.fromkeys(self.map.all_ids, ReadOutcome.OK)
         self.flags = dict.fromkeys(self.map.all_ids, 0)
+        self.period_s = 0.0
+        self.now_s = 0.0
 
     def cycle(self, goals=None, pressing=(False, False, False), grip_targets=None):
         goals = goals or self.angles
@@ -44,7 +47,8 @@ class Robot:
                 self.monitor.observe_read(sid, outcome, self.flags[sid])
             self.segments[k].refresh(self.map)
             assert ids
-        return self.monitor.end_cycle(self.segments, goals, pressing, 0.0, grip_targets)
+        self.now_s += self.period_s
+        return self.monitor.end_cycle(self.segments, goals, pressing, self.now_s, grip_targets)
 
     def run(self, cycles, **kwargs):
         found = []
@@ -362,3 +366,33 @@ def test_a_servo_off_its_siblings_by_less_than_stuck_deg_without_strain_is_no_fa
     robot.run(3)
     robot.positions[2] = robot.map.servo_goal_deg(2, 46.0)  # 6 deg off, drawing what they do
     assert robot.run(20) == []
+
+
+def moving_out_to_the_wall(robot, per_cycle_deg):
+    """Segment 0 driven from 0 toward 100 deg at ``per_cycle_deg`` a cycle (what the monitor
+    learns of its speed) until the wall stops it at 74 deg."""
+    robot.period_s = 0.05
+    robot.angles = [0.0, 40.0, 40.0]
+    robot.run(2)
+    goals = [100.0, 40.0, 40.0]
+    targets = (True, False, False)
+    while robot.angles[0] + per_cycle_deg < 74.0:
+        robot.angles[0] += per_cycle_deg
+        assert robot.cycle(goals=goals, grip_targets=targets) == []
+    robot.angles[0] = 74.0
+    robot.currents.update({1: 827.0, 2: 827.0, 3: 676.0, 4: 827.0})  # at the wall, still rising
+    assert robot.cycle(goals=goals, grip_targets=targets) == []
+    robot.currents.update({1: 1800.0, 2: 1800.0, 3: 572.0, 4: 1800.0})  # servo 3 at its cap
+    return robot.cycle(goals=goals, grip_targets=targets)
+
+
+def test_a_press_is_judged_once_the_setpoints_have_reached_its_goal():
+    # the goal moves on as the step ends: the one cycle in which the setpoints have reached it
+    # (at the fastest the segment was seen to move) is the evidence, currents rising or not
+    (failure,) = moving_out_to_the_wall(Robot(), 35.0)
+    assert failure.kind == "weak" and failure.servos == (3,)
+
+
+def test_a_press_whose_setpoints_may_still_slew_is_not_judged():
+    # seen moving no faster than 15 deg a cycle: its setpoints cannot have reached 100 deg yet
+    assert moving_out_to_the_wall(Robot(), 15.0) == []

@@ -382,12 +382,13 @@ async def walk_until(
     return seen
 
 
-def daemon_config(short_dir: Path, name: str):
+def daemon_config(short_dir: Path, name: str, **sections: Any):
     return make_config(
         short_dir,
         name,
         loop={"clock": "lockstep", "period_s": PERIOD_S},
         relearn={"enabled": False},
+        **sections,
     )
 
 
@@ -438,6 +439,21 @@ async def test_without_a_profile_fighting_servos_give_no_false_grip(short_dir):
     assert grips and all(g["angle_deg"] >= 73.7 - 2.0 for g in grips), grips
 
 
+async def test_servos_all_fighting_alike_never_grip_standing_in_free_air(short_dir):
+    # without a profile nothing says what they should draw (every segment draws 300 mA more):
+    # what keeps a contracted segment standing at its goal from reading as a grip is that no
+    # wall holds it short of that goal
+    fighting = World(servos={sid: ServoWorld(current_offset_ma=300.0) for sid in range(1, 25)})
+    robot = SimRobot(
+        RobotParams(course=Course(wall_width_mm=250.0)), lockstep_s=PERIOD_S, world=fighting
+    )
+    async with running(daemon_config(short_dir, "hp-all-fight"), robot) as (path, _task):
+        seen = await walk_until(path, robot, 20.0, stop_at_failure=True)
+    assert seen[-1]["failures"] == []
+    at_rest = [g for s in seen for g in s["segments"] if g["angle_deg"] < 10.0]
+    assert at_rest and not any(g["gripping"] for g in at_rest)
+
+
 FAULTS = {
     "weak-30%": (Fault(kind=FaultKind.WEAK, servo=14, value=0.3), 3, "weak"),
     "dead": (Fault(kind=FaultKind.DEAD, servo=7), 1, "no_reply"),
@@ -451,9 +467,16 @@ FAULTS = {
 async def test_a_fault_is_found_in_its_segment(short_dir, world, fault):
     injected, segment, kind = FAULTS[fault]
     robot = sim_robot(world)
-    async with running(daemon_config(short_dir, f"hp-{fault}-{world}"), robot) as (path, _task):
+    # a press to 0.3 of the stall current (the default grip current) is one a servo at 30 % of
+    # its torque gives whole: nothing then tells it from its siblings (EXPERIMENTS.md section
+    # 13); at half of stall its current falls short of theirs
+    grip = {"current_fraction_of_stall": 0.5} if fault.startswith("weak") else {}
+    config = daemon_config(short_dir, f"hp-{fault}-{world}", grip=grip)
+    async with running(config, robot) as (path, _task):
         await commission(path, robot)
         robot.inject(dataclasses.replace(injected, at_s=robot.elapsed_s + 2.0))
         seen = await walk_until(path, robot, 20.0, stop_at_failure=True)
     (failure,) = seen[-1]["failures"]
     assert (failure["segment"], failure["kind"]) == (segment, kind), failure
+    if fault == "broken-link":  # judged within the step, not at its end
+        assert failure["cycle"] not in seen[-1]["step_end_cycles"], failure
