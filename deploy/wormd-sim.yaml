@@ -44,7 +44,7 @@ grip:
   release_current_ma: 180.0     # hysteresis: it stops gripping below this
   search_rate_deg_per_s: 120.0  # how fast an expanding segment is driven out looking for the wall
   confirm_cycles: 2             # consecutive cycles over the threshold before a grip counts
-  current_fraction_of_stall: 0.3  # a grip presses to this fraction of the stall current (calibrate press measures there)
+  current_fraction_of_stall: 0.5  # a grip presses to this fraction of the stall current (calibrate press measures there)
 
 gait:
   default: two-motion           # the gait `wormctl walk` uses unless told

@@ -80,6 +80,7 @@ grip:
   # Used only until `wormctl calibrate press` measures each segment's own (the profile's).
   current_threshold_ma: 250.0   # mean servo current of a segment pressing on the wall
   release_current_ma: 180.0     # below this a gripping segment has let go (hysteresis)
+  current_fraction_of_stall: 0.5  # a grip presses to this fraction of the stall current
   search_rate_deg_per_s: 120.0
   confirm_cycles: 2
 

@@ -50,7 +50,7 @@ SLOT_NAMES: Final[tuple[str, ...]] = tuple(
 #: at stall heats toward its cut-out within minutes), still a firm press. A servo at 30 % of its
 #: torque can give this whole press, so its current does not fall short of its siblings' and the
 #: weak verdict cannot find it (at 0.5 it would; EXPERIMENTS.md, section 13).
-DEFAULT_GRIP_FRACTION = 0.3
+DEFAULT_GRIP_FRACTION = 0.5
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,9 +1,12 @@
 """The self-test: every segment contracts, expands to the wall, grips and lets go, judged against
 the profile.
 
-``wormctl selftest``, one segment at a time (the others are left as they are), at the reduced
-max torque of the press calibration (a grip needs no more; and a servo that lost torque shows
-below its siblings the sooner):
+``wormctl selftest``, one segment at a time (the others are left as they are), at a reduced
+max torque: what the segment's calibrated hold needs (its servos' hold current as a fraction of
+stall) with the press calibration's margin, and never more than the press calibration's. A
+healthy servo gives the hold with a third to spare; a servo that lost more than that shows
+below its siblings (where a wall is near the limit, or the servos are soft, the hold is light:
+at the press calibration's torque a servo at 30 % could give all of it):
 
 1. torque on without a jump; the segment is driven at full speed to a free angle well inside the
    wall and held: its angle must follow the goal (within ``follow_tol_deg``), each servo's
@@ -34,7 +37,7 @@ from __future__ import annotations
 import asyncio
 import statistics
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
 import structlog
@@ -75,6 +78,7 @@ class SegmentCheck:
     threshold_ma: float | None = None
     released_ma: float | None = None  # the mean current after letting go
     release_ma: float | None = None
+    max_torque_pct: int | None = None  # what it was tested at
     duration_s: float = 0.0
 
     @property
@@ -97,6 +101,7 @@ class SegmentCheck:
             "threshold_ma": num(self.threshold_ma, 0),
             "released_ma": num(self.released_ma, 0),
             "release_ma": num(self.release_ma, 0),
+            "max_torque_pct": self.max_torque_pct,
             "duration_s": round(self.duration_s, 2),
         }
 
@@ -168,6 +173,16 @@ class _Settings:
     max_torque_pct: int
 
 
+def segment_torque_pct(profile: Profile, servo_ids: Sequence[int], most_pct: int) -> int:
+    """The max torque (%) segment ``servo_ids`` is self-tested at: its calibrated hold current
+    as a fraction of stall, with the press calibration's margin, at most ``most_pct`` (a
+    segment without a hold measured: ``most_pct``)."""
+    holds = [h for sid in servo_ids if (h := profile.servo(sid).hold_ma) is not None]
+    if not holds or profile.stall_current_ma <= 0.0:
+        return most_pct
+    return min(most_pct, press_torque_pct(max(holds) / profile.stall_current_ma))
+
+
 async def selftest(
     bus: Bus,
     servo_map: ServoMap,
@@ -193,7 +208,8 @@ async def selftest(
 
     ``servo_map``: the config's servos and limits (the profile's signs and offsets are used; it
     must be zero and press calibrated, of this robot: ProfileError otherwise). ``max_torque_pct``:
-    default the press calibration's (:func:`~.calibrate.press_torque_pct`)."""
+    every segment's (default: each segment's own, :func:`segment_torque_pct`, at most the press
+    calibration's, :func:`~.calibrate.press_torque_pct`)."""
     smap = profile.servo_map(servo_map)
     if not profile.press_calibrated:
         raise ProfileError("the profile has no press calibration: run `wormctl calibrate press`")
@@ -227,8 +243,13 @@ async def selftest(
         )
         check = SegmentCheck(k, contact_deg=profile.contact_deg(k))
         began = driver.now_s
+        check.max_torque_pct = (
+            pct if max_torque_pct is not None else segment_torque_pct(profile, smap.ids[k], pct)
+        )
         try:
-            await _test_segment(driver, profile, k, settings, check)
+            await _test_segment(
+                driver, profile, k, replace(settings, max_torque_pct=check.max_torque_pct), check
+            )
         except CommissioningError as exc:
             check.reasons.append(str(exc))
             log.warning("selftest_segment_aborted", segment=k, error=str(exc))

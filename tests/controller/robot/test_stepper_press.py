@@ -550,4 +550,6 @@ async def test_walking_a_minute_on_stiff_servos_presses_at_the_grip_current(shor
     presses = held["presses"]
     assert presses["source"] == "profile" and presses["at_stall"] == []
     assert presses["stall_spells"] == 0
-    assert all(cap is not None and cap < 5.0 for cap in presses["depth_cap_deg"])
+    # the grip current (half of stall, 900 mA) is about 5.3 segment deg past the wall here, at
+    # 160 mA a degree (the gait's own presses go 6 to 26 deg past it)
+    assert all(cap is not None and cap < 6.0 for cap in presses["depth_cap_deg"]), presses

@@ -152,8 +152,9 @@ def robot_of(key: str) -> dict[str, Any]:
     if key.startswith("gain x"):
         gain = float(key.split("x")[1])
         return {"world": World(servos={sid: ServoWorld(current_gain=gain) for sid in offsets})}
-    if key == "fighting":  # segment 1's servos draw 300 mA more each (fighting each other)
-        extra = {sid: ServoWorld(current_offset_ma=300.0) for sid in (5, 6, 7, 8)}
+    if key.startswith("fighting"):  # segment 1's servos draw 300 (hard: 750) mA more each
+        offset_ma = 750.0 if key == "fighting hard" else 300.0
+        extra = {sid: ServoWorld(current_offset_ma=offset_ma) for sid in (5, 6, 7, 8)}
         return {"world": World(servos=extra)}
     if key == "world no wall":
         return {"world": World(course=Course(wall_width_mm=420.0), servos=offsets)}
@@ -321,7 +322,7 @@ def test_press_measures_the_wall_and_the_currents(tmp_path: Any) -> None:
     profile = run.profile
     assert profile.press_calibrated and profile.zero_calibrated
     pct = press_torque_pct(profile.grip_fraction)
-    assert run.press.max_torque_pct == pct == 45
+    assert run.press.max_torque_pct == pct == 75
     for k in range(3):
         assert profile.contact_deg(k) == pytest.approx(WALL_DEG, abs=0.5)
         seg = profile.segment(k)
@@ -329,11 +330,11 @@ def test_press_measures_the_wall_and_the_currents(tmp_path: Any) -> None:
         moving = sum(s.moving_ma or 0.0 for s in servos) / 4
         hold = sum(s.hold_ma or 0.0 for s in servos) / 4
         assert moving < seg.release_ma < seg.grip_threshold_ma < hold
-        # the press stopped at the first step to reach the grip current (30 % of the
-        # datasheet's stall current, 540 mA: 8 degrees past the wall at 64 mA a degree), well
-        # below the cap of the 45 % max torque
+        # the press stopped at the first step to reach the grip current (half of the
+        # datasheet's stall current, 900 mA: 14 degrees past the wall at 64 mA a degree), well
+        # below the cap of the 75 % max torque
         assert profile.grip_current_ma <= hold < profile.grip_current_ma + 130.0
-        assert seg.hold_depth_deg == 8.0
+        assert seg.hold_depth_deg == 14.0
         assert hold < pct / 100 * profile.stall_current_ma
         for s in servos:
             assert s.idle_ma == pytest.approx(45.0, abs=10.0)
@@ -352,7 +353,7 @@ def test_press_measures_the_wall_and_the_currents(tmp_path: Any) -> None:
     path = tmp_path / "profile.yaml"
     save_profile(path, profile)
     assert load_profile(path, run.servo_map.ids) == profile
-    assert "press calibration at 45 % max torque" in run.press.text()
+    assert "press calibration at 75 % max torque" in run.press.text()
     assert run.press.as_dict()["segments"][0]["contact_deg"] == pytest.approx(WALL_DEG, abs=0.5)
 
 
@@ -456,8 +457,7 @@ def test_press_with_a_wall_out_of_reach_in_a_world() -> None:
 @needs_world
 def test_press_raises_the_threshold_of_servos_fighting_each_other() -> None:
     """A segment whose servos draw 300 mA more (fighting each other) in free air: its
-    threshold and release are above that, so the fight reads as no grip; and it is noted.
-    (The grip current bounds its whole current, the fight's included: its grip is shallow.)"""
+    threshold and release are above that, so the fight reads as no grip; and it is noted."""
     profile = calibrated("fighting").profile
     fight = profile.segment(1)
     for sid in (5, 6, 7, 8):
@@ -468,7 +468,19 @@ def test_press_raises_the_threshold_of_servos_fighting_each_other() -> None:
     assert fight.grip_threshold_ma > profile.segment(0).grip_threshold_ma + 100.0
     notes = "\n".join(profile.notes)
     assert "segment 1: its servos draw" in notes and "fighting each other?" in notes
-    assert "segment 1: its grip draws only" in notes
+    # the grip (half of stall, 900 mA) still draws well above the fight's 345 mA
+    assert "its grip draws only" not in notes
+
+
+@needs_world
+def test_press_notes_a_fight_that_leaves_little_margin_for_the_grip() -> None:
+    """Servos fighting with 750 mA each: the grip current bounds the whole current, the fight's
+    included, so the grip is shallow and hard to tell by current; that is noted."""
+    profile = calibrated("fighting hard").profile
+    fight = profile.segment(1)
+    assert fight.grip_threshold_ma > profile.segment(0).grip_threshold_ma + 300.0
+    notes = "\n".join(profile.notes)
+    assert "segment 1: its grip draws only" in notes, notes
     assert "segment 0: its grip" not in notes
 
 
@@ -499,7 +511,7 @@ async def test_torque_limit_register_is_what_the_press_ran_at(line_factory: Any)
     await calibrate_press(
         line.bus, line.servo_map, zero, period_s=PERIOD_S, sleep=watching, progress=progress
     )
-    assert seen and set(seen) == {45}
+    assert seen and set(seen) == {75}
     read = await line.bus.transact(requests.read_memory(2, 0x23, 1))
     assert read.values == {"max_torque": 100.0}
 

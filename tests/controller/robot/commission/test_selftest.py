@@ -134,7 +134,10 @@ def test_servos_fighting_each_other_are_reported() -> None:
     reasons = report.segments[1].reasons
     assert reasons[0].startswith("servo 5 draws 345 mA standing still in free air where the ")
     assert all("fighting its siblings?" in reason for reason in reasons[:4])
-    assert "the grip did not let go" in reasons[-1]  # it draws the fight's current still
+    # its grip lets go to the fight's current, which is below the release level at a grip of
+    # half of stall (at 0.3 of stall it was above it: "the grip did not let go")
+    assert len(reasons) == 4
+    assert report.segments[1].released_ma == pytest.approx(345.0, abs=15.0)
 
 
 def test_the_report_as_json_and_as_a_table() -> None:
@@ -144,7 +147,7 @@ def test_the_report_as_json_and_as_a_table() -> None:
     assert data["passed"] is False and data["failed"] == [2]
     assert data["segments"][0]["passed"] is True
     assert data["segments"][2]["contact_deg"] == pytest.approx(WALL_DEG, abs=0.5)
-    assert data["max_torque_pct"] == 45
+    assert data["max_torque_pct"] == 75
     text = report.text()
     assert text.splitlines()[0].startswith("segment  result  contact deg")
     assert "FAIL" in text and "segment 2 FAIL: opened to" in text
