@@ -6,7 +6,7 @@ duration_s: 16
 faults:
 - kind: weak
   servo: 22
-  factor: 0.5
+  factor: 0.3
   at_s: 5.0
 expect:
   detected_segments:

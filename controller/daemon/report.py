@@ -188,6 +188,8 @@ class Report:
             "working_segments": list(snap.working),
             # misses the host's starvation explains, and runs a confirming read disproved
             "misses_not_counted": health.uncounted(),
+            # segments whose servos draw current standing still in free air (fighting each other)
+            "fighting": {str(k): fight for k, fight in health.fighting().items()},
             "gait": None
             if snap.gait_name is None
             else {

@@ -423,6 +423,7 @@ async def test_servos_fighting_since_the_calibration_are_reported_and_grip_only_
     segment = final["segments"][2]
     assert segment["health"] == "suspect" and "the profile measured" in segment["reason"]
     assert "servos 9, 10, 11, 12 draw" in segment["reason"]
+    assert list(final["fighting"]) == ["2"] and final["fighting"]["2"]["servos"] == [9, 10, 11, 12]
     contact = 73.7  # the channel's wall, for these links
     grips = [s["segments"][2] for s in seen if s["segments"][2]["gripping"]]
     assert grips and all(g["angle_deg"] >= contact - 2.0 for g in grips), grips
@@ -467,11 +468,9 @@ FAULTS = {
 async def test_a_fault_is_found_in_its_segment(short_dir, world, fault):
     injected, segment, kind = FAULTS[fault]
     robot = sim_robot(world)
-    # a press to 0.3 of the stall current (the default grip current) is one a servo at 30 % of
-    # its torque gives whole: nothing then tells it from its siblings (EXPERIMENTS.md section
-    # 13); at half of stall its current falls short of theirs
-    grip = {"current_fraction_of_stall": 0.5} if fault.startswith("weak") else {}
-    config = daemon_config(short_dir, f"hp-{fault}-{world}", grip=grip)
+    # at the default grip current (half of stall) a servo at 30 % of its torque falls short of
+    # its siblings (at 0.3 of stall it gives the whole press: EXPERIMENTS.md section 13)
+    config = daemon_config(short_dir, f"hp-{fault}-{world}")
     async with running(config, robot) as (path, _task):
         await commission(path, robot)
         robot.inject(dataclasses.replace(injected, at_s=robot.elapsed_s + 2.0))
