@@ -292,7 +292,7 @@ def fault_from_dict(obj: object, path: str = "fault") -> Fault:
             f"{path}.kind: unknown fault kind {_show(raw_kind)}; known: {', '.join(FaultKind)}"
         ) from None
     parameter = PARAMETER_OF[kind]
-    allowed = _COMMON_KEYS if kind not in LINE_KINDS else _LINE_KEYS
+    allowed: tuple[str, ...] = _COMMON_KEYS if kind not in LINE_KINDS else _LINE_KEYS
     allowed = (*allowed, parameter) if parameter is not None else allowed
     for key in obj:
         if key not in allowed:

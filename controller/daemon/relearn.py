@@ -107,6 +107,7 @@ class RelearnSupervisor:
         self._lockstep_resume: Callable[[], None] | None = None
         self.resumes: BoundedLog[dict[str, Any]] = BoundedLog()
         self.refiner: Refiner | None = None
+        self.refine_from_cycle: int | None = None  # the cycle the refiner was attached at
         self.refine_error: str | None = None
         self.refinements: BoundedLog[dict[str, Any]] = BoundedLog()
         self._refine_task: asyncio.Task[None] | None = None
@@ -277,8 +278,11 @@ class RelearnSupervisor:
                 return
             if current(gait, working):
                 self.refiner = refiner
+                self.refine_from_cycle = self._cycle()
                 self.refine_error = None
-                log.info("refining", gait=gait.name, working=list(working))
+                log.info(
+                    "refining", gait=gait.name, working=list(working), cycle=self.refine_from_cycle
+                )
 
         self._refine_task = asyncio.create_task(attach(), name="refine-load")
 
@@ -304,6 +308,7 @@ class RelearnSupervisor:
             self._refine_task.cancel()
         self._refine_task = None
         self.refiner = None
+        self.refine_from_cycle = None
 
     def next_targets(self, gait: Gait) -> tuple[float, ...] | None:
         """The next step's targets when the refiner drives ``gait`` (None: the gait's own)."""

@@ -204,7 +204,9 @@ class Report:
             **BoundedLog.newest_of(snap.failures).as_status("failures"),
             "step_end_cycles": list(snap.step_end_cycles),
             **relearn.resumes.as_status("resumes"),
-            "refinement": None if relearn.refiner is None else relearn.refiner.as_dict(),
+            "refinement": None
+            if relearn.refiner is None
+            else relearn.refiner.as_dict() | {"from_cycle": relearn.refine_from_cycle},
             **relearn.refinements.as_status("refinements"),
             "refine_unavailable": relearn.refine_error,
             **self._faults.as_status(),

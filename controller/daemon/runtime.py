@@ -638,9 +638,10 @@ class Runtime:
             if lockstep and not self._clock_released.is_set():
                 await self._hold_clock()
                 next_s = loop.time()
-            refining = self.relearn.refine_task
             if lockstep:
                 await self.relearn.lockstep_wait(self.state is State.RELEARNING)
+            # after the wait: a relearning run it ends starts the reading of its tables
+            refining = self.relearn.refine_task
             if lockstep and refining is not None and not refining.done():
                 # the shared clock waits for the tables (a few ms): refinement then starts at
                 # the same step however fast the machine reads a file

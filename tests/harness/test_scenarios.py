@@ -133,11 +133,10 @@ def test_the_figures_do_not_depend_on_the_machines_pace(workdir):
     second = run("dead-middle", workdir / "b")
     (relearning,) = first["relearnings"]
     assert relearning["resume_cycles"] is not None and first["speed_after_mm_per_s"] > 10.0
-    for key in ("detections", "resume_cycles", "speed_before_mm_per_s"):
+    # (the speed after resuming differed by 0.4 % when the refiner's tables, read in a thread,
+    # were attached in whichever cycle the thread finished)
+    for key in ("detections", "resume_cycles", "speed_before_mm_per_s", "speed_after_mm_per_s"):
         assert first[key] == second[key], key
-    # KNOWN DEFECT (issue 14, to find): since the detector and press changes the speed after
-    # resuming differs between two runs by up to 0.4 % (92.33 against 91.93 mm/s); it was equal
-    assert first["speed_after_mm_per_s"] == pytest.approx(second["speed_after_mm_per_s"], rel=0.01)
     for key in ("working_segments", "kept", "learned_mm_per_step", "kept_mm_per_step"):
         assert first["relearnings"][0][key] == second["relearnings"][0][key], key
 

@@ -10,6 +10,7 @@ import shutil
 import signal
 import socket
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ import pytest
 
 from controller.daemon import main as daemon
 from controller.daemon.config import config_from_mapping
+from controller.daemon.relearn import RelearnSupervisor
 from controller.daemon.runtime import Runtime
 from controller.daemon.sdnotify import Notifier
 from controller.daemon.server import AlreadyRunningError
@@ -598,3 +600,43 @@ async def test_learning_reports_its_progress_and_stops_with_the_daemon(short_dir
         assert 0 < learning["trials_done"] < learning["trials"]
     # the daemon stopped (exit 0, checked by running()) and took its worker with it
     assert not list((short_dir / "state").glob("*.npz"))
+
+
+async def test_in_lockstep_refinement_starts_at_the_resume_however_slow_its_tables_load(
+    short_dir, monkeypatch
+):
+    """A relearning run ends at its shared-clock time; its tables are then read in a thread
+    for the refiner. In lockstep the clock waits for them, so the refiner is attached in the
+    cycle of the resume however slow the file is (it used to be attached a cycle later, or
+    within that cycle when the file was read fast: the speed after a relearning then depended
+    on the machine's load)."""
+    make_refiner = RelearnSupervisor._make_refiner
+
+    def slow_disk(self, *args):
+        time.sleep(0.5)  # the loop's cycles take a few ms here: a hundred of them meanwhile
+        return make_refiner(self, *args)
+
+    monkeypatch.setattr(RelearnSupervisor, "_make_refiner", slow_disk)
+    config = make_config(
+        short_dir, "e2e-refine-lockstep", loop={"clock": "lockstep"}, **QUICK_RELEARN
+    )
+    robot = SimRobot(RobotParams(course=Course(wall_width_mm=250.0)), lockstep_s=0.03)
+    async with running(config, robot) as (path, _task):
+        await call(path, "walk")
+        await asyncio.sleep(0.2)
+        await call(path, "fault", action="inject", segment=2, kind="dead")
+        for _ in range(600):
+            status = await call(path, "status")
+            refinement = status["refinement"]
+            if status["resumes"] and refinement is not None and refinement["steps_measured"] >= 6:
+                break
+            await asyncio.sleep(0.02)
+        else:
+            raise AssertionError(f"no refinement: {status['state']} {status['reason']}")
+    (resume,) = status["resumes"]
+    assert resume.get("learn_wall_s") is not None  # a relearning run's, not a stored gait's
+    # attached before the cycle after the resume began: the same cycle on any machine
+    assert refinement["from_cycle"] == resume["cycle"], (refinement, resume)
+    ended = [c for c in status["step_end_cycles"] if c > resume["cycle"]]
+    # every step since the resume measured, but the one under way when the status was taken
+    assert len(ended) - refinement["steps_measured"] in (0, 1), (ended, refinement)
