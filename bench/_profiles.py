@@ -18,10 +18,16 @@ import functools
 import itertools
 import os
 from pathlib import Path
+from typing import Any
 
 from controller.bus.bus import Bus, BusConfig
 from controller.bus.transport import SerialTransport
-from controller.robot.commission.calibrate import calibrate_press, calibrate_zero
+from controller.robot.commission.calibrate import (
+    PressCalibration,
+    ZeroCalibration,
+    calibrate_press,
+    calibrate_zero,
+)
 from controller.robot.profile import Profile, profile_path, save_profile
 from controller.robot.segments import ServoMap
 from sim.protocol_sim import register_robot, unregister
@@ -37,35 +43,77 @@ async def _no_wait(_seconds: float) -> None:
     await asyncio.sleep(0)
 
 
+class SimCalibrationLine:
+    """``robot`` (an in-process simulated robot on a lockstep clock: the procedures' cycle is
+    its ``lockstep_s``) behind ``sim://NAME``, a bus on it and the servo map of its servos: what
+    the calibration procedures run on. ``limits_deg``: the servo map's (default the
+    geometry's)."""
+
+    def __init__(
+        self,
+        robot: SimRobot,
+        limits_deg: tuple[float, float] | None = None,
+        prefix: str = "profile",
+    ) -> None:
+        if limits_deg is None:
+            geometry = Geometry()
+            limits_deg = (geometry.min_angle_deg, geometry.max_angle_deg)
+        if robot.lockstep_s is None:
+            raise ValueError("the calibration line needs a robot on a lockstep clock")
+        self.robot = robot
+        self.period_s: float = robot.lockstep_s
+        self.name = f"{prefix}-{os.getpid()}-{next(_names)}"
+        register_robot(self.name, robot)
+        self.bus = Bus(
+            SerialTransport.open(f"sim://{self.name}"), BusConfig(timeout_margin_s=0.002)
+        )
+        self.servo_map = ServoMap.build(
+            ServoMap.default(robot.params.n_segments).ids, limits_deg=limits_deg
+        )
+
+    def close(self) -> None:
+        self.bus.close()
+        unregister(self.name)
+
+    def __enter__(self) -> SimCalibrationLine:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    async def zero(self, **kwargs: Any) -> ZeroCalibration:
+        """``calibrate zero`` (kwargs: calibrate_zero's)."""
+        return await calibrate_zero(
+            self.bus, self.servo_map, period_s=self.period_s, sleep=_no_wait, **kwargs
+        )
+
+    async def press(self, profile: Profile, **kwargs: Any) -> PressCalibration:
+        """``calibrate press`` from ``profile`` (kwargs: calibrate_press's)."""
+        return await calibrate_press(
+            self.bus, self.servo_map, profile, period_s=self.period_s, sleep=_no_wait, **kwargs
+        )
+
+    async def calibrated(self, straighten: bool = False) -> Profile:
+        """``calibrate zero`` (``straighten``: the links held straight first, as a person's
+        hands do) then ``calibrate press``: the press-calibrated profile."""
+        if straighten:
+            self.robot.straighten()
+        return (await self.press((await self.zero()).profile)).profile
+
+
+def profile_of(robot: SimRobot, straighten: bool = False) -> Profile:
+    """The press-calibrated profile the real procedures make of ``robot`` (see
+    :class:`SimCalibrationLine`)."""
+    with SimCalibrationLine(robot) as line:
+        return asyncio.run(line.calibrated(straighten))
+
+
 @functools.cache
 def calibrated_profile(segments: int = 6, wall_width_mm: float = 250.0) -> Profile:
     """The press-calibrated profile of the default simulated robot of ``segments`` segments in a
     channel ``wall_width_mm`` wide (made once per shape in this process)."""
-    geometry = Geometry()
-    robot = SimRobot(
-        RobotParams(n_segments=segments, course=Course(wall_width_mm=wall_width_mm)),
-        lockstep_s=PERIOD_S,
-    )
-    name = f"profile-{os.getpid()}-{next(_names)}"
-    register_robot(name, robot)
-    bus = Bus(SerialTransport.open(f"sim://{name}"), BusConfig(timeout_margin_s=0.002))
-    servo_map = ServoMap.build(
-        ServoMap.default(segments).ids,
-        limits_deg=(geometry.min_angle_deg, geometry.max_angle_deg),
-    )
-
-    async def run() -> Profile:
-        zero = await calibrate_zero(bus, servo_map, period_s=PERIOD_S, sleep=_no_wait)
-        press = await calibrate_press(
-            bus, servo_map, zero.profile, period_s=PERIOD_S, sleep=_no_wait
-        )
-        return press.profile
-
-    try:
-        return asyncio.run(run())
-    finally:
-        bus.close()
-        unregister(name)
+    params = RobotParams(n_segments=segments, course=Course(wall_width_mm=wall_width_mm))
+    return profile_of(SimRobot(params, lockstep_s=PERIOD_S))
 
 
 def install_sim_profile(

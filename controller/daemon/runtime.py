@@ -30,6 +30,10 @@ own the rest, each its own state:
   one, and the faults held for a gait step;
 - :class:`~controller.daemon.latch.EstopLatch`: the estop latch, in memory and in the runtime
   directory's latch file, until ``arm``;
+- :class:`~controller.daemon.torque.TorqueControl`: every torque write (on without a jump, never
+  after an estop), and the servos a torque-on left off;
+- :class:`~controller.daemon.profile_use.ProfileUse`: the profile the servos are driven by (its
+  offsets, grip thresholds, curves and press bounds), or why there is none;
 - :class:`~controller.daemon.report.Report`: status, telemetry and the periodic summary, built
   from a :class:`~controller.daemon.state.Snapshot` of the runtime.
 
@@ -62,16 +66,16 @@ from controller.daemon.learn import LearnJob, gait_name
 from controller.daemon.linecheck import LineCheck
 from controller.daemon.link import BusLink
 from controller.daemon.paths import default_state_dir
+from controller.daemon.profile_use import ProfileUse
 from controller.daemon.relearn import RelearnSupervisor, relearned
 from controller.daemon.report import STATS_WINDOW, LoopStats, Report
 from controller.daemon.schedule import ReadSchedule
 from controller.daemon.sdnotify import Notifier
 from controller.daemon.state import LOGGER, REST_DEG, BoundedLog, Snapshot, State
+from controller.daemon.torque import TorqueControl
 from controller.robot.health import Failure, HealthMonitor
 from controller.robot.odometry import Odometer
-from controller.robot.power import PowerError, PowerReport, safe_torque_on, write_angle_limits
-from controller.robot.press import PressLimits
-from controller.robot.profile import LineInfo, Profile, ProfileError, load_profile
+from controller.robot.profile import LineInfo, Profile
 from controller.robot.segments import RobotConfig, ServoMap, make_segments
 from controller.robot.stepper import Phase, StepExecutor, StepSettings, builtin_gaits
 from wormcore import protocol as proto
@@ -80,7 +84,6 @@ from wormcore.gaits import Gait
 from wormcore.kinematics import contact_angle_deg
 from wormcore.layout import MIN_WORKING_SEGMENTS
 from wormcore.params import RobotParams
-from wormcore.wire import CommandError, ErrorCode
 
 __all__ = ["COMMANDS", "LoopStats", "Runtime", "State", "model_params", "servo_map_of"]
 
@@ -212,9 +215,12 @@ class Runtime:
             self.link.diagnosis = line_check.diagnosis
         self.faults = StepFaults(injector)
         self.latch = latch if latch is not None else EstopLatch(None)
-        # held around every torque-on write, which re-checks the latch inside it: an estop (which
-        # never waits for it) latches first, so no torque-on goes out after its torque-off
-        self._torque_lock = asyncio.Lock()
+        failed_mode = (
+            proto.TorqueMode.BRAKE
+            if config.safety.failed_segment == "brake"
+            else proto.TorqueMode.OFF
+        )
+        self.torque = TorqueControl(bus, servo_map, self.latch, failed_mode)
         self.report = Report(
             segments=self.segments,
             health=self.health,
@@ -241,11 +247,17 @@ class Runtime:
             grip_fraction=config.grip.current_fraction_of_stall,
             sleep=_yield if self.lockstep else asyncio.sleep,
         )
-        #: servos a torque-on left off, and why (status ``torque_left_off``)
-        self.left_off: dict[int, str] = {}
-        self.profile: Profile | None = None
-        self.profile_problem: str | None = None  # why there is no usable profile
-        self._load_profile()
+        self.profiles = ProfileUse(
+            config,
+            self.commissioning.profile_file,
+            config_map=self.config_map,
+            servo_map=servo_map,
+            segments=self.segments,
+            health=self.health,
+            executor=self.executor,
+            stall_current_ma=params.servo.stall_current_ma,
+        )
+        self.profiles.load()
         self.commands = CommandHandlers(
             self,
             commissioning=self.commissioning,
@@ -272,7 +284,6 @@ class Runtime:
         self._walk_started: tuple[float, float] | None = None  # (time, odometry) of walk start
         self._resume_walking = False
         self._relaxing = False
-        self.torque_on = False
         self.goal_angles: list[float] | None = None  # None: nothing commanded yet
         self._pending_failures: list[Failure] = []
         self._refusing_goals = False
@@ -300,74 +311,15 @@ class Runtime:
             transaction_s=None if check is None else check.transaction_s,
         )
 
-    def _load_profile(self) -> None:
-        """Read ``<state_dir>/profile.yaml`` and drive the servos by it: its signs and offsets,
-        its grip currents. A missing or unusable one is reported (and ``walk`` on a real port
-        refused), never fatal: the config's calibration stays."""
-        path = self.commissioning.profile_file
-        try:
-            profile = load_profile(path, self.config_map.ids)
-        except ProfileError as exc:
-            self.profile, self.profile_problem = None, str(exc)
-            self.health.use_profile(None)
-            if path.exists():
-                log.error("profile_unusable", path=str(path), error=str(exc))
-            self.executor.limit_presses(self._press_limits(None))
-            return
-        self.profile = profile
-        self.health.use_profile(profile)  # None of it without a press calibration
-        self.profile_problem = (
-            None
-            if profile.press_calibrated
-            else f"the profile at {path} has no press "
-            "calibration: run `wormctl commission` then `wormctl calibrate press`"
-        )
-        if profile.zero_calibrated:
-            self.servo_map.recalibrate(profile.signs, profile.offsets_deg)
-        if profile.press_calibrated:
-            for k, segment in enumerate(self.segments):
-                segment.grip.threshold_ma = profile.grip_threshold_ma(k)
-                segment.grip.release_ma = profile.release_ma(k)
-        log.info(
-            "profile",
-            path=str(path),
-            created_at=profile.created_at,
-            zero=profile.zero_calibrated,
-            press=profile.press_calibrated,
-        )
-        self.executor.limit_presses(self._press_limits(profile))
+    @property
+    def torque_on(self) -> bool:
+        """Torque on the working servos, as the loop drives them."""
+        return self.torque.on
 
-    def _press_limits(self, profile: Profile | None) -> PressLimits:
-        """How the presses are bounded: by the profile's grip depths once it has a press
-        calibration; else by measured current, against the config's fraction of the datasheet's
-        stall current."""
-        ids = self.servo_map.ids
-        fraction = self.config.grip.current_fraction_of_stall
-        if profile is not None and profile.press_calibrated:
-            if not math.isclose(profile.grip_fraction, fraction):
-                log.warning(
-                    "grip_fraction_differs",
-                    profile=profile.grip_fraction,
-                    config=fraction,
-                    done="presses go to the profile's grip current (its thresholds were "
-                    "measured there)",
-                    hint="run `wormctl calibrate press` again to grip at the config's",
-                )
-            return PressLimits.from_profile(profile, ids)
-        return PressLimits.measured(
-            ids,
-            model_params(self.config).servo.stall_current_ma,
-            fraction,
-            [segment.grip.threshold_ma for segment in self.segments],
-        )
-
-    def refuse_without_profile(self, cmd: str) -> None:
-        """On a real port (not the in-process simulator, nor a simulator's pty) ``cmd`` needs a
-        valid, press-calibrated profile."""
-        simulated = self.config.bus.is_sim or self.config.sim.control_socket is not None
-        if simulated or self.profile_problem is None:
-            return
-        raise CommandError(ErrorCode.REFUSED, f"{cmd} refused: {self.profile_problem}")
+    @property
+    def profile(self) -> Profile | None:
+        """The profile in use (None: none usable; see ``profiles.problem``)."""
+        return self.profiles.profile
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -393,84 +345,28 @@ class Runtime:
 
     async def _take_over(self, torque: proto.TorqueMode) -> None:
         """What start does, and a reconnection again: ``torque`` on the working segments' servos
-        (the failed ones' stay passive), read every servo whole, goals = the angles read.
-
-        Torque goes on safely (:func:`~controller.robot.power.safe_torque_on`): the angle-limit
-        registers written from the geometry first, then each servo's goal set to its present
-        position and read back; a servo that does not answer or whose goal did not land is left
-        off and logged."""
+        (the failed ones' stay passive), read every servo whole, goals = the angles read
+        (:meth:`TorqueControl.take_over <controller.daemon.torque.TorqueControl.take_over>`:
+        the angle limits written first, with a zero-calibrated profile, and no jump)."""
         ids = self.servo_map.all_ids
-        driven = [sid for k in self.working for sid in self.servo_map.ids[k]]
-        passive = [sid for sid in ids if sid not in driven]
-        async with self._torque_lock:
-            if self.latch.latched:
-                torque = proto.TorqueMode.OFF
-            if self.profile is not None and self.profile.zero_calibrated:
-                # from the measured offsets only: the config's may be "TO BE MEASURED", and a
-                # shaft outside limits made from them could not be taken over at all
-                await write_angle_limits(self.bus, self.servo_map)
-            if driven:
-                if torque is proto.TorqueMode.OFF:
-                    await self.bus.write_register(driven, "torque_enable", int(torque))
-                else:
-                    await self._power_up(driven, torque)
-            if passive:
-                mode = self._failed_mode()
-                if mode is proto.TorqueMode.OFF:
-                    await self.bus.write_register(passive, "torque_enable", int(mode))
-                else:
-                    await self._power_up(passive, mode)
-            if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
-                await self._torque_off()
-                torque = proto.TorqueMode.OFF
-            self.torque_on = torque is proto.TorqueMode.ON
-        missing = await self.schedule.read_whole()
-        if len(missing) == len(ids):
-            log.error("no_servo_answers", servos=len(ids))
-        elif missing:
-            log.warning("servos_silent_at_start", servos=missing)
-        self.goal_angles = self._angles_held()
 
-    async def _power_up(
-        self,
-        servo_ids: list[int],
-        mode: proto.TorqueMode,
-        before_torque: Callable[[], None] | None = None,
-    ) -> PowerReport | None:
-        """``mode`` on ``servo_ids`` without a jump (goal = present, read back, then torque);
-        those left off are logged. None when not one of them answered (the line is silent: the
-        bus link finds out and says so)."""
-        try:
-            report = await safe_torque_on(
-                self.bus, servo_ids, mode=mode, before_torque=before_torque
-            )
-        except PowerError as exc:
-            log.error("torque_on_refused", mode=mode.name.lower(), error=str(exc))
-            return None
-        self.left_off = {sid: why for sid, why in self.left_off.items() if sid not in servo_ids}
-        self.left_off.update(dict.fromkeys(report.silent, "no answer"))
-        self.left_off.update(report.refused)
-        if report.left_off:
-            log.warning(
-                "servos_left_torque_off",
-                silent=sorted(report.silent),
-                refused=list(report.refused.values()),
-                hint=(
-                    "their goal could not be set to where they stand, so torque stays off on "
-                    "them: check their power and wiring (`wormctl commission`, `wormctl scan`), "
-                    "or move a shaft that stands beyond its angle limits back by hand"
-                ),
-            )
-        return report
+        async def read_and_hold() -> None:
+            missing = await self.schedule.read_whole()
+            if len(missing) == len(ids):
+                log.error("no_servo_answers", servos=len(ids))
+            elif missing:
+                log.warning("servos_silent_at_start", servos=missing)
+            self.goal_angles = self._angles_held()
+
+        await self.torque.take_over(
+            self.working,
+            torque,
+            write_limits=self.profiles.zero_calibrated,
+            then=read_and_hold,
+        )
 
     def _angles_held(self) -> list[float]:
         return [REST_DEG if math.isnan(seg.angle_deg) else seg.angle_deg for seg in self.segments]
-
-    def _failed_mode(self) -> proto.TorqueMode:
-        """What a failed segment's servos are left in (``safety.failed_segment``)."""
-        if self.config.safety.failed_segment == "brake":
-            return proto.TorqueMode.BRAKE
-        return proto.TorqueMode.OFF
 
     def request_shutdown(self) -> None:
         self._stopping.set()
@@ -492,7 +388,7 @@ class Runtime:
             if self.link.lost:
                 log.warning("shutdown_while_bus_lost", hint="the servos keep their last goals")
             elif on_shutdown == "relax" or self.state is State.ESTOP or self.latch.latched:
-                await self._torque_off()
+                await self.torque.off()
                 done = "torque off on every servo"
             elif self.torque_on and self.goal_angles is not None:
                 self._stand_still()
@@ -528,36 +424,24 @@ class Runtime:
             )
             return False
         try:
-            await asyncio.wait_for(self._torque_off(), SAFE_STOP_TIMEOUT_S)
+            await asyncio.wait_for(self.torque.off(), SAFE_STOP_TIMEOUT_S)
         except Exception as exc:  # best effort: the daemon is exiting anyway
             log.error("emergency_stop_failed", why=why, error=f"{type(exc).__name__}: {exc}")
             return False
         log.warning("emergency_stop", why=why, done="torque off on every servo")
         return True
 
-    async def _torque_off(self) -> None:
-        await self.bus.write_register(
-            self.servo_map.all_ids, "torque_enable", int(proto.TorqueMode.OFF)
-        )
-        self.torque_on = False
-
     async def _torque_on(self, cmd: str) -> None:
         """Torque on every servo, holding the angles they have, for the command ``cmd``;
-        refused (``estopped``) if the estop is latched, before or during the writes. Each
-        servo's goal is set to its present position and read back before its torque goes on."""
-        async with self._torque_lock:
-            self.latch.check(cmd)
-            await self._power_up(
-                list(self.servo_map.all_ids),
-                proto.TorqueMode.ON,
-                before_torque=lambda: self.latch.check(cmd),  # an estop while the goals went out
-            )
-            if self.latch.latched:  # an estop while it went out: its torque-off may be first
-                await self._torque_off()
-                raise self.latch.refusal(cmd)
+        refused (``estopped``) if the estop is latched, before, during or after the writes.
+        Each servo's goal is set to its present position and read back before its torque goes
+        on."""
+
+        async def read_and_hold() -> None:
             await self.schedule.read_whole()
             self.goal_angles = self._angles_held()  # hold where the servos are: no jump
-            self.torque_on = True
+
+        await self.torque.turn_on(cmd, read_and_hold)
 
     # ------------------------------------------------------------------------- the loop
 
@@ -803,7 +687,7 @@ class Runtime:
 
     async def _react(self, failures: list[Failure]) -> None:
         """A segment failed: make it passive, then relearn over the rest, or stop (ranked)."""
-        mode = self._failed_mode()
+        mode = self.torque.failed_mode
         for failure in failures:
             record = failure.as_dict() | {"state": self.state.value}
             self.failure_log.append(record)
@@ -968,7 +852,7 @@ class Runtime:
 
     async def walk(self, name: str, gait: Gait, steps: int | None) -> None:
         self.latch.check("walk")
-        self.refuse_without_profile("walk")
+        self.profiles.refuse("walk")
         if not self.torque_on:
             await self._torque_on("walk")
         if self.state is not State.WALKING or name != self.gait_name:
@@ -987,7 +871,7 @@ class Runtime:
     async def walk_after_relearning(self, steps: int | None) -> None:
         """Segments failed while standing: learn a gait for the ones that work, then walk."""
         self.latch.check("walk")
-        self.refuse_without_profile("walk")
+        self.profiles.refuse("walk")
         if not self.torque_on:
             await self._torque_on("walk")
         self._resume_walking = True
@@ -1012,7 +896,7 @@ class Runtime:
         self._estopped()
         self._relaxing = False
         self._stop_after_step = False
-        await self._torque_off()
+        await self.torque.off()
         if await self.commissioning.cancel():
             log.warning("commissioning_job_cancelled", by="estop")
         log.warning(
@@ -1038,7 +922,7 @@ class Runtime:
         verdicts judged through the calibration as it was (a failed servo shows again within
         cycles, by its evidence), take every servo over again (safe torque-on) and stand idle
         (``immobile`` if fewer than three segments work)."""
-        self._load_profile()
+        self.profiles.load()
         cleared = self.health.clear()
         if cleared:
             log.warning("failures_cleared", segments=cleared, why="commissioning done")
@@ -1093,17 +977,7 @@ class Runtime:
         self.latch.check("health")
         cleared = self.health.clear(segment)
         if cleared:
-            async with self._torque_lock:
-                torque = proto.TorqueMode.ON if self.torque_on else proto.TorqueMode.OFF
-                if self.latch.latched:
-                    torque = proto.TorqueMode.OFF
-                ids = [sid for k in cleared for sid in self.servo_map.ids[k]]
-                if torque is proto.TorqueMode.ON:
-                    await self._power_up(ids, torque)
-                else:
-                    await self.bus.write_register(ids, "torque_enable", int(torque))
-                if torque is proto.TorqueMode.ON and self.latch.latched:  # an estop meanwhile
-                    await self._torque_off()
+            await self.torque.restore([sid for k in cleared for sid in self.servo_map.ids[k]])
             self._set_working()
             if self.state is State.IMMOBILE and len(self.working) >= MIN_WORKING_SEGMENTS:
                 self.state = State.HOLDING
@@ -1143,15 +1017,8 @@ class Runtime:
         status["commissioning"] = self.commissioning.as_dict()
         status["line"] = None if self.line_check is None else self.line_check.as_dict()
         status["presses"] = self.executor.press_status(self._started_s)
-        status["torque_left_off"] = {str(k): v for k, v in sorted(self.left_off.items())}
-        profile = self.profile
-        status["profile"] = {
-            "path": str(self.commissioning.profile_file),
-            "created_at": None if profile is None else profile.created_at,
-            "zero_calibrated": profile is not None and profile.zero_calibrated,
-            "press_calibrated": profile is not None and profile.press_calibrated,
-            "problem": self.profile_problem,
-        }
+        status["torque_left_off"] = self.torque.status()
+        status["profile"] = self.profiles.status()
         return status
 
     def telemetry(self) -> dict[str, Any]:

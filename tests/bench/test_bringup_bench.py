@@ -26,7 +26,7 @@ import pytest
 from bench import _bringup_run as run
 from bench import bringup
 from controller.bus.bus import Bus
-from controller.daemon import runtime
+from controller.daemon import torque
 from controller.robot.power import PowerReport
 from sim.world import World
 from wormcore import protocol as proto
@@ -308,7 +308,7 @@ def test_a_blind_torque_on_jumps_and_the_figure_shows_it(
 ) -> None:
     spec = next(s for s in bringup.design() if s.name == "power-on-goal-zero")
     safe = one_world(spec, short_dir / "safe", walk_s=1.0)
-    monkeypatch.setattr(runtime, "safe_torque_on", _blind_torque_on)
+    monkeypatch.setattr(torque, "safe_torque_on", _blind_torque_on)
     blind = one_world(spec, short_dir / "blind", walk_s=1.0)
     start = [t for t in safe["torque_on"] if t["phase"] == "start"]
     assert start and start[0]["servos"] == 24 and start[0]["jump_deg"] <= 1.0

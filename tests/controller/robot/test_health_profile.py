@@ -16,28 +16,25 @@ import dataclasses
 import functools
 import itertools
 import math
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, cast
 
 import pytest
 
+from bench._profiles import profile_of
 from controller.bus.bus import Bus, BusConfig, ReadOutcome, Request, Transaction
-from controller.bus.transport import SerialTransport
 from controller.daemon.config import Config, HealthConfig, LoopConfig, health_read_fields
 from controller.daemon.schedule import ReadSchedule
-from controller.robot.commission.calibrate import calibrate_press, calibrate_zero
 from controller.robot.health import HealthMonitor
 from controller.robot.profile import Profile
 from controller.robot.segments import ServoMap, make_segments
 from sim.faults import Fault, FaultKind
-from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
 from sim.world import ServoWorld, World
 from tests.controller.daemon.test_daemon import call, make_config, running, short_dir
 from wormcore import protocol as proto
-from wormcore.params import Course, Geometry, RobotParams, ServoSpec
+from wormcore.params import Course, RobotParams, ServoSpec
 
 __all__ = ["short_dir"]  # the fixture, shared
 
@@ -61,11 +58,6 @@ WORLDS: Mapping[str, World] = {
 }
 #: The channel's width (mm): 250 (the model's), or out of every segment's reach.
 WALL_MM = {"wide": 400.0}
-_names = itertools.count()
-
-
-async def _no_wait(_seconds: float) -> None:
-    await asyncio.sleep(0)
 
 
 @functools.cache
@@ -74,27 +66,7 @@ def calibrated(world: str, wall_mm: float = 250.0) -> Profile:
     robot = SimRobot(
         RobotParams(course=Course(wall_width_mm=wall_mm)), lockstep_s=PERIOD_S, world=WORLDS[world]
     )
-    name = f"health-profile-{os.getpid()}-{next(_names)}"
-    register_robot(name, robot)
-    bus = Bus(SerialTransport.open(f"sim://{name}"), BusConfig(timeout_margin_s=0.002))
-    geometry = Geometry()
-    servo_map = ServoMap.build(
-        ServoMap.default(6).ids, limits_deg=(geometry.min_angle_deg, geometry.max_angle_deg)
-    )
-
-    async def run() -> Profile:
-        robot.straighten()
-        zero = await calibrate_zero(bus, servo_map, period_s=PERIOD_S, sleep=_no_wait)
-        press = await calibrate_press(
-            bus, servo_map, zero.profile, period_s=PERIOD_S, sleep=_no_wait
-        )
-        return press.profile
-
-    try:
-        return asyncio.run(run())
-    finally:
-        bus.close()
-        unregister(name)
+    return profile_of(robot, straighten=True)
 
 
 # ---------------------------------------------------------------------------------------------

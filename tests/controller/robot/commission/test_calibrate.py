@@ -15,22 +15,20 @@ import functools
 import inspect
 import itertools
 import math
-import os
 import random
 from collections.abc import Iterator, Mapping
 from typing import Any
 
 import pytest
 
+from bench._profiles import SimCalibrationLine
 from controller.bus import requests
-from controller.bus.bus import Bus, BusConfig
-from controller.bus.transport import SerialTransport
+from controller.bus.bus import Bus
 from controller.robot.commission import CommissioningError, drive
 from controller.robot.commission.calibrate import (
     PressCalibration,
     ZeroCalibration,
     calibrate_press,
-    calibrate_zero,
     press_torque_pct,
 )
 from controller.robot.commission.drive import (
@@ -42,7 +40,6 @@ from controller.robot.commission.drive import (
 from controller.robot.profile import Profile, ProfileError, load_profile, save_profile
 from controller.robot.segments import ServoMap
 from sim.faults import Fault, FaultKind
-from sim.protocol_sim import register_robot, unregister
 from sim.robot import SimRobot
 from wormcore import protocol as p
 from wormcore.kinematics import contact_angle_deg
@@ -63,7 +60,6 @@ needs_world = pytest.mark.skipif(
 PERIOD_S = 0.02
 LIMITS_DEG = (0.0, 110.0)
 WALL_DEG = float(contact_angle_deg(250.0))  # 73.74 deg: the paper's channel
-_names = itertools.count()
 
 
 async def no_wait(_seconds: float) -> None:
@@ -71,37 +67,14 @@ async def no_wait(_seconds: float) -> None:
     await asyncio.sleep(0)
 
 
-class SimLine:
-    """A lockstep simulated robot behind ``sim://NAME``, and a bus on it."""
+class SimLine(SimCalibrationLine):
+    """A lockstep simulated robot of ``n_segments`` behind ``sim://NAME``, and a bus on it
+    (``robot``: other SimRobot arguments)."""
 
     def __init__(self, n_segments: int = 3, **robot: Any) -> None:
         params = robot.pop("params", None) or RobotParams(n_segments=n_segments)
-        self.robot = SimRobot(params, lockstep_s=PERIOD_S, seed=5, **robot)
-        self.name = f"calibrate-{os.getpid()}-{next(_names)}"
-        register_robot(self.name, self.robot)
-        self.bus = Bus(
-            SerialTransport.open(f"sim://{self.name}"), BusConfig(timeout_margin_s=0.002)
-        )
-        self.servo_map = ServoMap.build(
-            ServoMap.default(params.n_segments).ids, limits_deg=LIMITS_DEG
-        )
-
-    def close(self) -> None:
-        self.bus.close()
-        unregister(self.name)
-
-    async def zero(self, **kwargs: Any) -> ZeroCalibration:
-        return await calibrate_zero(
-            self.bus, self.servo_map, period_s=PERIOD_S, sleep=no_wait, **kwargs
-        )
-
-    async def press(self, profile: Profile, **kwargs: Any) -> PressCalibration:
-        return await calibrate_press(
-            self.bus, self.servo_map, profile, period_s=PERIOD_S, sleep=no_wait, **kwargs
-        )
-
-    async def calibrated(self) -> Profile:
-        return (await self.press((await self.zero()).profile)).profile
+        sim = SimRobot(params, lockstep_s=PERIOD_S, seed=5, **robot)
+        super().__init__(sim, LIMITS_DEG, prefix="calibrate")
 
     def torque(self) -> dict[int, tuple[p.TorqueMode, int]]:
         """Each servo's torque mode and max torque (%), the simulator's ground truth."""
