@@ -555,10 +555,18 @@ def _fault_line(result: Mapping[str, Any]) -> str:
     if result.get("injected") is False:
         return f"not injected: {result['why_not_injected']}"
     named = [f"segment {f['segment']} {f['kind']}" for f in result.get("failures", [])]
+    suspect = [s["reason"] for s in suspect_in_segment(result)]
     return (
         f"not named in segment {result.get('segment')} within {DETECT_WINDOW_STEPS} steps "
-        f"(verdicts: {', '.join(named) or 'none'})"
+        f"(verdicts: {', '.join(named) or 'none'}"
+        + (f"; suspect there: {'; '.join(suspect)}" if suspect else "")
+        + ")"
     )
+
+
+def suspect_in_segment(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The suspect reasons a fault run saw in the fault's own segment."""
+    return [s for s in result.get("suspect", []) if s["segment"] == result.get("segment")]
 
 
 async def fault_run(

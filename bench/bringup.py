@@ -57,9 +57,10 @@ in ``starts``. ``period_115200_latency_3ms``: the same at 115200 with 3 ms of ad
 
 The keys: ``worlds`` (each: name, why, knobs, and its figures), ``wall_widths_mm``,
 ``scan_found_all``, ``selftest_passed`` (count, of, all), ``line_check_ok`` (count, of, all),
-``false_verdicts`` (total, target, per world), ``missed`` (total, target, which),
-``misattributed`` (total, which), ``detect_cycles_max`` (dead), ``detect_steps_max`` (weak,
-broken link), ``late`` (detections over those), ``torque_on_jump_deg_max``,
+``false_verdicts`` (total, target, per world), ``missed`` (total, target, which, and
+``shown_suspect``: those whose segment the daemon showed suspect), ``misattributed`` (total,
+which), ``detect_cycles_max`` (dead), ``detect_steps_max`` (weak, broken link), ``late``
+(detections over those), ``torque_on_jump_deg_max``,
 ``period_115200``, ``period_460800``, ``targets`` (each: target, value, met),
 ``targets_met`` / ``targets_run``, ``errors`` (worlds a step of which failed), ``quick``,
 ``settings``, ``duration_s``.
@@ -406,6 +407,7 @@ def summarise(
         "per_world": per_world,
     }
     missed: list[str] = []
+    missed_suspect: list[str] = []  # missed, but the segment was shown suspect
     misattributed: list[str] = []
     late: list[str] = []
     cycles: list[int] = []
@@ -422,6 +424,8 @@ def summarise(
                 continue
             if not fault.get("detected"):
                 missed.append(where)
+                if fault.get("injected") and run.suspect_in_segment(fault):
+                    missed_suspect.append(where)
                 missed_kinds.add(name)
                 continue
             latency = fault["latency_cycles"] if name == "dead" else fault["latency_steps"]
@@ -439,7 +443,12 @@ def summarise(
         ]
         missed_kinds |= {f.name for f in faults if f.name not in w.get("faults", {})}
     ran = sum(len(w.get("faults", {})) for w in worlds)
-    report["missed"] = {"total": len(missed), "target": 0, "which": missed}
+    report["missed"] = {
+        "total": len(missed),
+        "target": 0,
+        "which": missed,
+        "shown_suspect": missed_suspect,
+    }
     report["misattributed"] = {"total": len(misattributed), "target": 0, "which": misattributed}
     # a kind missed anywhere has no finite worst case
     report["detect_cycles_max"] = None if "dead" in missed_kinds or not cycles else max(cycles)

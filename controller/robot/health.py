@@ -70,8 +70,9 @@ sample, and at the step's end:
   servo's load is its current above its idle current (the profile's; without one, its
   free-air current).
 * **Weak.** A servo whose load falls below ``weak_ratio`` of what its siblings' press says it
-  should draw, by ``WEAK_MIN_DEFICIT_MA`` or more (noise on a light press is no weakness), with
-  that at least ``press_min_load_ma``: "weak". What the siblings' press says: without a profile
+  should draw, by ``WEAK_MIN_DEFICIT_MA`` or more (``WEAK_MIN_DEFICIT_CALIBRATED_MA`` with a
+  profile: noise on a light press is no weakness), with that at least ``press_min_load_ma``:
+  "weak". What the siblings' press says: without a profile
   their median load; with one, their loads each against its own calibrated curve at the press
   depth (the goal's distance beyond where the wall stops the segment, clipped to the deepest
   press calibrated, where each servo's own measurement holds), times this servo's curve there:
@@ -79,7 +80,16 @@ sample, and at the step's end:
   more than the stall current allows. With a profile the whole segment is also judged against
   its curve (the profile's ``expected_load_ma`` at the press depth; beyond the calibrated
   presses its slope, up to the datasheet's stall current): its mean load below ``weak_ratio`` of
-  the curve's, by ``WEAK_MIN_DEFICIT_MA`` or more: the segment is "weak".
+  the curve's, by ``WEAK_MIN_DEFICIT_CALIBRATED_MA`` or more: the segment is "weak".
+* **Short of its press** (with a profile): a servo whose load stays below
+  ``WEAK_SUSPECT_RATIO`` of what its siblings' press and its own curve say, by
+  ``WEAK_SUSPECT_MIN_DEFICIT_MA`` or more, in ``WEAK_SUSPECT_STEPS`` pressing steps in a row,
+  short of a weak verdict: suspect, the reason naming the servo and pointing at ``wormctl
+  selftest``. A servo that lost most of its torque gives what a light press asks of it nearly
+  whole (at 30 % of its torque it gives about 80 % of a press at a third of the stall current,
+  the rest its siblings' share), and no verdict from current alone can tell that from a servo
+  that reads a little low without calling healthy robots failed; the self-test's torque-limited
+  press tells them apart.
 * **Cannot press** (a broken link): a segment the step is to press that opened to the mechanical
   limit without load, while the other segments found the wall, measured within the last
   ``CONTACT_FRESH_STEPS`` steps, well inside its reach (``limit_margin_deg``), and, with a
@@ -136,8 +146,19 @@ FREE_AIR_SAMPLES = 9
 FIGHT_MIN_MA = 150.0
 #: ... judged once it has this many free-air samples.
 FIGHT_MIN_SAMPLES = 3
-#: A weak servo's load falls short of what its siblings' press says by at least this (mA).
+#: A weak servo's load falls short of what its siblings' press says by at least this (mA),
+#: without a profile: uncalibrated servos' readings differ from one another as well as by noise.
 WEAK_MIN_DEFICIT_MA = 200.0
+#: ... and with a profile (each servo against its own curve, only the readings' noise is left):
+#: 3.75 standard deviations of the noisiest current reading the harness injects (40 mA), on a
+#: step's median, in ``step_evidence`` steps in a row.
+WEAK_MIN_DEFICIT_CALIBRATED_MA = 150.0
+#: A pressing servo below this fraction of what its siblings' press and its curve say ...
+WEAK_SUSPECT_RATIO = 0.9
+#: ... by this much (mA) or more ...
+WEAK_SUSPECT_MIN_DEFICIT_MA = 60.0
+#: ... in this many pressing steps in a row is suspect (short of its press).
+WEAK_SUSPECT_STEPS = 4
 #: An expected load (mA) below this does not normalise a servo's load (too light a press).
 MIN_EXPECTED_MA = 50.0
 #: A servo off its siblings' angle that draws this many times their load, and this much more
@@ -277,6 +298,8 @@ class _SegmentEvidence:
     unpressed_steps: int = 0
     unpressed_now: bool = False  # this step opened it to the limit without load
     weak_steps: int = 0
+    short_steps: int = 0  # pressing steps in a row a servo of it was short of its press
+    short_note: str | None = None  # the suspect reason once that is WEAK_SUSPECT_STEPS
     samples: list[_PressSample] = field(default_factory=list)  # this step's press samples
     clean_cycles: int = 0
     suspect_reason: str | None = None
@@ -292,6 +315,15 @@ class _SegmentEvidence:
 class _Weak:
     servos: tuple[int, ...] | None  # None: the whole segment
     reason: str
+
+
+@dataclass(frozen=True)
+class _Short:
+    """A servo short of its press: not weak, but below ``WEAK_SUSPECT_RATIO`` of it."""
+
+    servo_id: int
+    load_ma: float
+    should_ma: float
 
 
 def _median_of_others(values: Mapping[int, float], servo_id: int) -> float:
@@ -589,6 +621,8 @@ class HealthMonitor:
             fight = self._fighting(k, segment, free_air)
             if fight is not None:
                 suspect.append(fight)
+            if seg_ev.short_note is not None:
+                suspect.append(seg_ev.short_note)
             stuck = self._stuck(k, segment, goals_deg)
             seg_ev.last_deg = angle
             seg_ev.last_goal_deg = goal
@@ -923,10 +957,15 @@ class HealthMonitor:
 
     def _weak(self, k: int) -> _Weak | None:
         """The weakness this step's press samples of segment k show, if any."""
+        return self._press_verdict(k)[0]
+
+    def _press_verdict(self, k: int) -> tuple[_Weak | None, _Short | None]:
+        """What this step's press samples of segment k show: a weakness, or (with a profile,
+        short of that) the servo furthest short of its press, if any."""
         s = self.settings
         samples = self._segment[k].samples
         if not samples:
-            return None
+            return None, None
         ids = list(samples[0].loads_ma)
         load = {sid: statistics.median(p.loads_ma[sid] for p in samples) for sid in ids}
         expected = _medians([p.expected_ma for p in samples], ids)
@@ -937,19 +976,21 @@ class HealthMonitor:
             if (
                 wanted >= s.press_min_load_ma
                 and measured < s.weak_ratio * wanted
-                and wanted - measured >= WEAK_MIN_DEFICIT_MA
+                and wanted - measured >= WEAK_MIN_DEFICIT_CALIBRATED_MA
             ):
                 return _Weak(
                     None,
                     f"segment {k}: presses with {measured:.0f} mA of load where its calibration "
                     f"says {wanted:.0f} mA at {depth:.0f} deg past the wall (weak)",
-                )
+                ), None
         if len(ids) < 3:
-            return None
+            return None, None
         if scale is not None and any(v < MIN_EXPECTED_MA for v in scale.values()):
             scale = None  # too light a press to tell a servo's scale by
         ratio = load if scale is None else {sid: load[sid] / scale[sid] for sid in ids}
+        floor_ma = WEAK_MIN_DEFICIT_MA if scale is None else WEAK_MIN_DEFICIT_CALIBRATED_MA
         worst: tuple[float, int, float] | None = None
+        short: _Short | None = None
         for sid in ids:
             theirs = _median_of_others(ratio, sid)
             should = theirs if scale is None else theirs * scale[sid]
@@ -957,18 +998,25 @@ class HealthMonitor:
                 should = min(should, self.profile.stall_current_ma - self._idle_ma(sid))
             if should < s.press_min_load_ma:
                 continue
-            if load[sid] < s.weak_ratio * should and should - load[sid] >= WEAK_MIN_DEFICIT_MA:
+            if load[sid] < s.weak_ratio * should and should - load[sid] >= floor_ma:
                 share = load[sid] / should
                 if worst is None or share < worst[0]:
                     worst = (share, sid, should)
+            elif (
+                scale is not None
+                and load[sid] < WEAK_SUSPECT_RATIO * should
+                and should - load[sid] >= WEAK_SUSPECT_MIN_DEFICIT_MA
+                and (short is None or load[sid] / should < short.load_ma / short.should_ma)
+            ):
+                short = _Short(sid, load[sid], should)
         if worst is None:
-            return None
+            return None, short
         _, sid, should = worst
         return _Weak(
             (sid,),
             f"servo {sid}: presses with {load[sid]:.0f} mA of load where its siblings' press "
             f"says {should:.0f} mA (weak)",
-        )
+        ), None
 
     def _fail_weak(self, k: int, weak: _Weak) -> Failure:
         servos = self.servo_map.ids[k] if weak.servos is None else weak.servos
@@ -1002,15 +1050,30 @@ class HealthMonitor:
                 seg_ev.unpressed_steps = 0
             seg_ev.unpressed_now = False
             if seg_ev.samples:
-                weak = self._weak(k)
+                weak, short = self._press_verdict(k)
                 if weak is not None:
                     seg_ev.weak_steps += 1
                     if seg_ev.weak_steps >= s.step_evidence:
                         found.append(self._fail_weak(k, weak))
                 else:
                     seg_ev.weak_steps = 0
+                self._judge_short(seg_ev, short)
             seg_ev.samples.clear()
         return found
+
+    @staticmethod
+    def _judge_short(seg_ev: _SegmentEvidence, short: _Short | None) -> None:
+        """Count a pressing step's shortfall; the suspect reason once it has lasted."""
+        if short is None:
+            seg_ev.short_steps, seg_ev.short_note = 0, None
+            return
+        seg_ev.short_steps += 1
+        if seg_ev.short_steps >= WEAK_SUSPECT_STEPS:
+            seg_ev.short_note = (
+                f"servo {short.servo_id}: presses with {short.load_ma:.0f} mA of load where its "
+                f"siblings' press says {short.should_ma:.0f} mA, {seg_ev.short_steps} pressing "
+                "steps in a row (short of torque? `wormctl commission`, then `wormctl selftest`)"
+            )
 
     def _fail(self, k: int, servos: tuple[int, ...], kind: str, reason: str) -> Failure:
         failure = Failure(k, tuple(servos), kind, reason, self.cycle, self.step, self.now_s)

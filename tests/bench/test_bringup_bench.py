@@ -177,6 +177,7 @@ def test_the_report_counts_what_the_worlds_say() -> None:
     report = bringup.summarise(worlds, {})
     assert report["false_verdicts"] == {"total": 2, "target": 0, "per_world": {"a": 2, "b": 0}}
     assert report["missed"]["which"] == ["a: dead"]  # the undetectable one is not missed
+    assert report["missed"]["shown_suspect"] == []
     assert (
         report["misattributed"]["total"] == 1 and "segment 5" in report["misattributed"]["which"][0]
     )
@@ -381,3 +382,26 @@ def test_the_quick_run_prints_one_json_object_its_totals_those_of_its_worlds() -
         assert period["period_s"] * 1000.0 >= period["cycle_ms"] >= period["wire_cycle_ms"] > 0
     ratio = out["period_115200"]["wire_cycle_ms"] / out["period_460800"]["wire_cycle_ms"]
     assert 3.0 < ratio < 4.0
+
+
+def test_a_missed_fault_whose_segment_was_shown_suspect_is_listed_so() -> None:
+    shown = fault_record("weak", detected=False) | {
+        "injected": True,
+        "segment": 2,
+        "suspect": [
+            {"segment": 1, "reason": "servo 6: 1 replies missing lately"},
+            {"segment": 2, "reason": "servo 10: presses with 527 mA of load where ..."},
+        ],
+    }
+    elsewhere = fault_record("dead", detected=False) | {
+        "injected": True,
+        "segment": 3,
+        "suspect": [{"segment": 2, "reason": "servo 10: presses with ..."}],
+    }
+    unseen = fault_record("broken_link", detected=False, expected=False)
+    faults = {"weak": shown, "dead": elsewhere, "broken_link": unseen}
+    report = bringup.summarise([world_record("a", faults=faults)], {})
+    assert report["missed"]["which"] == ["a: weak", "a: dead"]
+    assert report["missed"]["shown_suspect"] == ["a: weak"]
+    assert "suspect there: servo 10" in run._fault_line(shown)
+    assert "suspect there" not in run._fault_line(elsewhere)

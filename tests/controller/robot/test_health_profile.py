@@ -26,7 +26,7 @@ from bench._profiles import profile_of
 from controller.bus.bus import Bus, BusConfig, ReadOutcome, Request, Transaction
 from controller.daemon.config import Config, HealthConfig, LoopConfig, health_read_fields
 from controller.daemon.schedule import ReadSchedule
-from controller.robot.health import HealthMonitor
+from controller.robot.health import WEAK_SUSPECT_STEPS, Failure, HealthMonitor
 from controller.robot.profile import Profile
 from controller.robot.segments import ServoMap, make_segments
 from sim.faults import Fault, FaultKind
@@ -164,6 +164,46 @@ def test_a_weak_servo_is_judged_by_its_own_curve_against_its_siblings():
     found = robot.cycle(goals, pressing) + robot.cycle(goals, pressing)
     (failure,) = found
     assert failure.kind == "weak" and failure.servos == (14,)
+
+
+def test_a_weak_servo_whose_current_reads_low_is_found_on_a_light_press():
+    robot = Robot(calibrated("gain"))  # servo 5 reports 0.6 of its load current
+    robot.angles[1] = 74.0
+    goals = [40.0, 83.0, 40.0, 40.0, 40.0, 40.0]  # 9 deg past the wall: servo 5 348 mA
+    pressing = [False, True, False, False, False, False]
+    robot.press(1, 9.0, {5: 0.5})  # 174 mA short, over three readings' spread of 40 mA
+    found = robot.cycle(goals, pressing) + robot.cycle(goals, pressing)
+    (failure,) = found
+    assert failure.kind == "weak" and failure.servos == (5,)
+
+
+def test_a_servo_short_of_its_press_step_after_step_is_suspect_not_failed():
+    robot = Robot(calibrated("gain"))
+    robot.angles[3] = 74.0
+    goals = [40.0, 40.0, 40.0, 100.0, 40.0, 40.0]
+    pressing = [False, False, False, True, False, False]
+
+    def pressing_step(share: float) -> list[Failure]:
+        robot.press(3, 26.0, {14: share})
+        found = [f for _ in range(3) for f in robot.cycle(goals, pressing)]
+        robot.monitor.end_step(robot.segments, pressing, pressing)
+        return found
+
+    for step in range(1, WEAK_SUSPECT_STEPS):  # 80 %: short, not weak
+        assert pressing_step(0.8) == []
+        assert robot.monitor.health(3) == ("ok", None), step
+    assert pressing_step(0.8) == []
+    robot.cycle(goals, pressing)
+    health, reason = robot.monitor.health(3)
+    assert health == "suspect" and reason is not None
+    assert reason.startswith("servo 14: presses with") and "wormctl selftest" in reason
+    assert f"{WEAK_SUSPECT_STEPS} pressing steps in a row" in reason
+    assert pressing_step(1.0) == []  # a whole press ends the count
+    robot.cycle(goals, pressing)
+    assert robot.monitor._segment[3].short_note is None
+    for _ in range(2 * WEAK_SUSPECT_STEPS):  # 95 % is within a reading's spread
+        assert pressing_step(0.95) == []
+    assert robot.monitor._segment[3].short_steps == 0
 
 
 def test_fighting_is_judged_against_the_profiles_idle_current():
