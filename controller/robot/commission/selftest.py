@@ -3,10 +3,11 @@ the profile.
 
 ``wormctl selftest``, one segment at a time (the others are left as they are), at a reduced
 max torque: what the segment's calibrated hold needs (its servos' hold current as a fraction of
-stall) with the press calibration's margin, and never more than the press calibration's. A
-healthy servo gives the hold with a third to spare; a servo that lost more than that shows
-below its siblings (where a wall is near the limit, or the servos are soft, the hold is light:
-at the press calibration's torque a servo at 30 % could give all of it):
+stall) with the press calibration's margin, and never more than the press calibration's (where
+a wall is near the limit, or the servos are soft, the hold is light: at the press calibration's
+torque a servo at 30 % could give all of it). A healthy servo gives the hold with a third to
+spare; a servo that lost more than that shows below its siblings, and one below 0.4 of its
+torque (``weak_ratio`` over the margin) fails:
 
 1. torque on without a jump; the segment is driven at full speed to a free angle well inside the
    wall and held: its angle must follow the goal (within ``follow_tol_deg``), each servo's
