@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import time
 from collections.abc import Awaitable, Callable, Coroutine, Mapping
 from dataclasses import dataclass
@@ -171,6 +172,7 @@ class Commissioning:
         self._line = line
         self._sleep = sleep
         self._grip_fraction = grip_fraction
+        self._config_baud = bus.config.baud  # the config's bus.baud: the port opened at it
         self.job: Job | None = None
         self._task: asyncio.Task[dict[str, Any]] | None = None
         self._handlers: dict[str, Callable[[Args], Awaitable[dict[str, Any]]]] = {
@@ -366,7 +368,9 @@ class Commissioning:
 
         async def renumber(job: Job) -> dict[str, Any]:
             job.message = f"servo {servo_id} -> {new}: writing, flashing, rebooting"
-            return _result(await set_id(self._bus, servo_id, new))
+            moved = await set_id(self._bus, servo_id, new)
+            configured = new in self._servo_map.all_ids
+            return _result(dataclasses.replace(moved, configured=configured))
 
         return await self._run("servo set-id", renumber)
 
@@ -381,7 +385,7 @@ class Commissioning:
             change = await change_baud(
                 self._bus, self._servo_map.all_ids, baud, progress=self._progress(job)
             )
-            return _result(change)
+            return _result(dataclasses.replace(change, config_baud=self._config_baud))
 
         return await self._run("baud", work)
 

@@ -49,7 +49,8 @@ class BaudChange:
     ``already`` lists the servos that answered at ``new_baud`` already; ``recovered`` is True
     when the servos were not all at the line's rate to begin with (an interrupted move);
     ``retried`` the servos silent at the new rate after the move, found across the rates and
-    the move finished.
+    the move finished; ``config_baud`` the config's ``bus.baud`` (None: not known), to say
+    whether the config must change.
     """
 
     old_baud: int
@@ -61,6 +62,15 @@ class BaudChange:
     duration_s: float
     found_at: Mapping[int, int] = field(default_factory=dict)
     retried: tuple[int, ...] = ()
+    config_baud: int | None = None
+
+    @property
+    def config_to_change(self) -> bool:
+        """Whether the config's ``bus.baud`` must be set to ``new_baud`` (when it is not known:
+        whenever the line moved)."""
+        if self.config_baud is None:
+            return self.new_baud != self.old_baud or self.recovered
+        return self.config_baud != self.new_baud
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -73,7 +83,7 @@ class BaudChange:
             "found_at": {str(k): v for k, v in sorted(self.found_at.items())},
             "retried": list(self.retried),
             "duration_s": round(self.duration_s, 3),
-            "config_baud_to_set": self.new_baud,
+            "config_baud_to_set": self.new_baud if self.config_to_change else None,
         }
 
     def text(self) -> str:
@@ -103,11 +113,13 @@ class BaudChange:
             f"the line is at {self.new_baud} baud and all {len(self.servo_ids)} servos "
             f"({format_ids(self.servo_ids)}) answer there ({self.duration_s:.1f} s)"
         )
-        if self.new_baud != self.old_baud or self.recovered:
+        if self.config_to_change:
             lines.append(
                 f"set bus.baud: {self.new_baud} in the config: wormd opens the line at "
                 "bus.baud when it starts"
             )
+        elif self.config_baud is not None:
+            lines.append(f"the config's bus.baud is {self.new_baud} already")
         return "\n".join(lines)
 
 

@@ -186,6 +186,8 @@ class SetIdResult:
     new_id: int
     model_number: int | None
     duration_s: float
+    #: whether the config's ``robot.servo_ids`` holds the new ID already (None: not known)
+    configured: bool | None = None
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -193,14 +195,17 @@ class SetIdResult:
             "new_id": self.new_id,
             "model_number": self.model_number,
             "duration_s": round(self.duration_s, 3),
+            "configured": self.configured,
         }
 
     def text(self) -> str:
-        return (
+        done = (
             f"servo {self.old_id} is now servo {self.new_id}: written, flashed, rebooted; it "
-            f"answers at ID {self.new_id} and ID {self.old_id} is silent. Put {self.new_id} "
-            "in the config's robot.servo_ids where this servo sits."
+            f"answers at ID {self.new_id} and ID {self.old_id} is silent."
         )
+        if self.configured:
+            return f"{done} The config's robot.servo_ids has {self.new_id} already."
+        return f"{done} Put {self.new_id} in the config's robot.servo_ids where this servo sits."
 
 
 def _show(value: float) -> str:

@@ -177,7 +177,9 @@ async def test_servos_at_another_baud_are_moved_back_through_commissioning(short
         assert status["bus"]["lost"] is True
         await call(path, "commission", action="enter")
         moved = await call(path, "baud", baud=460_800)
-        assert "text" in moved
+        # the servos came to the config's rate: nothing to change in the config
+        assert moved["config_baud_to_set"] is None
+        assert "the config's bus.baud is 460800 already" in moved["text"]
         assert all(s.listen_baud == 460_800 for s in robot.servos)
         await call(path, "commission", action="done")
         for _ in range(600):
@@ -188,6 +190,20 @@ async def test_servos_at_another_baud_are_moved_back_through_commissioning(short
         assert status["bus"]["lost"] is False, status["bus"]
         assert status["state"] == "idle"
         assert all(s.torque_mode.name == "ON" for s in robot.servos)
+
+
+async def test_set_id_says_whether_the_config_names_the_new_id(short_dir):
+    robot = SimRobot(RobotParams(course=Course(wall_width_mm=250.0)), baud=460_800)
+    config = make_config(short_dir, "cm-set-id")  # the real clock: the reboot takes its time
+    async with running(config, robot) as (path, _task):
+        await call(path, "commission", action="enter")
+        away = await call(path, "servo", id=24, action="set-id", new=30)
+        assert away["configured"] is False
+        assert "Put 30 in the config's robot.servo_ids" in away["text"]
+        back = await call(path, "servo", id=30, action="set-id", new=24)
+        assert back["configured"] is True
+        assert "The config's robot.servo_ids has 24 already." in back["text"]
+        await call(path, "commission", action="done")
 
 
 async def test_a_servo_the_torque_on_leaves_off_is_in_status(short_dir):

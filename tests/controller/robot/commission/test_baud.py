@@ -15,7 +15,7 @@ import pytest
 from controller.bus.bus import Bus, BusConfig
 from controller.bus.transport import SerialTransport
 from controller.robot.commission import CommissioningError
-from controller.robot.commission.baud import change_baud, recover
+from controller.robot.commission.baud import BaudChange, change_baud, recover
 from controller.robot.commission.registers import FLASH_WAIT_S, POLL_S
 from controller.robot.commission.scan import scan
 from sim.faults import Fault, FaultKind
@@ -272,3 +272,27 @@ def test_the_line_moves_through_a_real_tty_to_wormsim(processes, tmp_path):
     asyncio.run(go())
     proc.terminate()
     proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize(
+    ("config_baud", "old_baud", "recovered", "to_set"),
+    [
+        (None, 115200, False, 460800),  # not known: the line moved, so the config must follow
+        (None, 460800, False, None),  # not known, nothing moved
+        (None, 460800, True, 460800),  # an interrupted move finished
+        (115200, 115200, False, 460800),  # the config is at the old rate
+        (460800, 115200, False, None),  # the config says the new rate already
+        (460800, 460800, True, None),
+    ],
+)
+def test_the_config_change_is_advised_only_when_the_config_differs(
+    config_baud: int | None, old_baud: int, recovered: bool, to_set: int | None
+) -> None:
+    change = BaudChange(
+        old_baud, 460800, (1, 2), {}, (1, 2), recovered, 1.0, config_baud=config_baud
+    )
+    assert change.as_dict()["config_baud_to_set"] == to_set
+    advice = "set bus.baud: 460800 in the config" in change.text()
+    assert advice is (to_set is not None)
+    already = "the config's bus.baud is 460800 already" in change.text()
+    assert already is (to_set is None and config_baud is not None)

@@ -12,6 +12,7 @@ from controller.bus.bus import Bus
 from controller.robot.commission import CommissioningError
 from controller.robot.commission.registers import (
     FLASH_WAIT_S,
+    SetIdResult,
     get_register,
     set_id,
     set_register,
@@ -216,3 +217,13 @@ def test_set_id_that_does_not_take_says_where_to_look(lines):
         bus.close()
 
     asyncio.run(go())
+
+
+@pytest.mark.parametrize("configured", [None, False, True])
+def test_set_id_says_whether_the_config_must_name_the_new_id(configured: bool | None) -> None:
+    result = SetIdResult(30, 24, 0x3010, 1.2, configured=configured)
+    text = result.text()
+    assert text.startswith("servo 30 is now servo 24: written, flashed, rebooted;")
+    assert ("Put 24 in the config's robot.servo_ids" in text) is (not configured)
+    assert ("robot.servo_ids has 24 already" in text) is bool(configured)
+    assert result.as_dict()["configured"] is configured
