@@ -13,6 +13,9 @@ bytes (no servo moves: only Futaba's ACK request and reads are sent):
    message names the rate and both ways to fix it); nothing at any rate, with the adapter
    echoing, is servos without power; nothing at all (not even an echo) is servos without power
    or the A/B wires swapped; bytes that are neither echo nor replies are a wrong baud or noise.
+   An expected ID whose ACK came back garbled (bytes, but no ACK) is *garbled*, not silent: two
+   servos answering to one ID collide on the line (``wormctl scan`` names colliding IDs), or
+   noise.
 3. **Timing.** With servos answering: ``TIMING_ROUNDS`` rounds of the control loop's own reads,
    each transaction timed; the measured cycle (the goal packet's wire time plus every read at
    the line's measured time, the low decile of the samples: a busy host makes some of them
@@ -70,6 +73,7 @@ class LineCheck:
     echo_found: bool | None  # None: nothing came back at all, so it cannot be told
     answered: list[int] = field(default_factory=list)
     silent: list[int] = field(default_factory=list)
+    garbled: list[int] = field(default_factory=list)  # bytes came back, but no ACK
     other_baud: int | None = None  # the rate the servos answer at, when not the configured one
     junk_bytes: int = 0  # bytes back that were neither the echo nor a reply
     transaction_s: float | None = None  # one read transaction, measured (the low decile)
@@ -92,6 +96,7 @@ class LineCheck:
             "echo_found": self.echo_found,
             "answered": len(self.answered),
             "silent": sorted(self.silent),
+            "garbled": sorted(self.garbled),
             "other_baud": self.other_baud,
             "junk_bytes": self.junk_bytes,
             "transaction_ms": ms(self.transaction_s),
@@ -125,10 +130,18 @@ async def _raw_ack(bus: Bus, servo_id: int) -> tuple[bytes, bytes]:
     return packet, bytes(got)
 
 
-async def _probe(bus: Bus, ids: Sequence[int]) -> tuple[list[int], bool | None, int]:
-    """ACK every servo of ``ids`` raw: (those that answered, the echo seen or not (None when
-    nothing at all came back), stray bytes)."""
+@dataclass
+class _Probe:
+    answered: list[int]
+    echo: bool | None  # None: nothing at all came back
+    junk: int  # stray bytes
+    garbled: list[int]  # bytes back (beyond any echo), but no ACK
+
+
+async def _probe(bus: Bus, ids: Sequence[int]) -> _Probe:
+    """ACK every servo of ``ids`` raw."""
     answered: list[int] = []
+    garbled: list[int] = []
     echoes = 0
     exchanges_with_bytes = 0
     junk = 0
@@ -144,11 +157,13 @@ async def _probe(bus: Bus, ids: Sequence[int]) -> tuple[list[int], bool | None, 
         if rest[:1] == bytes((proto.ACK_BYTE,)):
             answered.append(sid)
             rest = rest[1:]
+        elif rest:
+            garbled.append(sid)
         junk += len(rest)
     echo: bool | None = None
     if exchanges_with_bytes:
         echo = echoes * 2 > exchanges_with_bytes  # most of the answered exchanges echoed
-    return answered, echo, junk
+    return _Probe(answered, echo, junk, garbled)
 
 
 async def _time_reads(bus: Bus, plan: ReadPlan, ids: Sequence[int]) -> float | None:
@@ -182,9 +197,11 @@ async def check_line(bus: Bus, config: Config) -> LineCheck:
     ids = list(config.robot.all_servo_ids())
     configured = config.bus.baud
     check = LineCheck(baud=configured, echo_configured=config.bus.echo, echo_found=None)
-    answered, echo, junk = await _probe(bus, ids)
-    check.answered, check.echo_found, check.junk_bytes = answered, echo, junk
-    check.silent = [sid for sid in ids if sid not in answered]
+    probe = await _probe(bus, ids)
+    answered, echo = probe.answered, probe.echo
+    check.answered, check.echo_found, check.junk_bytes = answered, echo, probe.junk
+    check.garbled = probe.garbled
+    check.silent = [sid for sid in ids if sid not in answered and sid not in probe.garbled]
     if check.echo_mismatch:
         assert echo is not None
         bus.config = dataclasses.replace(bus.config, echo=echo)
@@ -201,6 +218,12 @@ async def check_line(bus: Bus, config: Config) -> LineCheck:
         return check
     if check.silent:
         log.warning("servos_silent_at_line_check", servos=check.silent)
+    if check.garbled:
+        log.warning(
+            "servos_garbled_at_line_check",
+            servos=check.garbled,
+            hint="two servos on one ID collide, or noise: `wormctl commission`, `wormctl scan`",
+        )
     lockstep = config.loop.clock == "lockstep"
     check.wire_cycle_s = cycle_wire_time_s(config)
     if not lockstep:
@@ -216,19 +239,25 @@ async def _diagnose_silence(bus: Bus, config: Config, check: LineCheck) -> str:
     """No servo acknowledged at the configured rate: why, in words."""
     configured = config.bus.baud
     if bus.baud_settable:
-        probes = check.silent[:OTHER_BAUD_PROBES]
+        probes = sorted([*check.silent, *check.garbled])[:OTHER_BAUD_PROBES]
         try:
             for baud in proto.BAUD_RATE_CODES.values():
                 if baud == configured:
                     continue
                 await bus.set_baud(baud)
-                answered, _echo, _junk = await _probe(bus, probes)
-                if answered:
+                if (await _probe(bus, probes)).answered:
                     check.other_baud = baud
                     return _fix_hint(config, baud)
         finally:
             if bus.config.baud != configured and not bus.lost:
                 await bus.set_baud(configured)
+    if check.garbled:
+        others = ", the others not at all" if check.silent else ""
+        return (
+            f"servos {', '.join(map(str, check.garbled))} answer garbled{others}: two servos on "
+            "one ID collide, or noise on the line (`wormctl commission`, then `wormctl scan` "
+            "names colliding IDs)"
+        )
     if check.echo_found:
         return (
             f"no servo answers at any baud rate ({len(check.silent)} asked) while the adapter "

@@ -142,3 +142,24 @@ def test_an_explicit_period_with_headroom_is_kept(line):
     config = _config(loop={"period_s": 0.5})
     check = _check(line(config, _robot()), config)
     assert control_period_s(apply(check, config)) == 0.5
+
+
+def test_two_servos_on_one_id_are_garbled_not_silent(line):
+    config = _config()
+    ids = ((1, 2, 3, 4), (5, 6, 7, 7), (9, 10, 11, 12))  # servo 8 answers to 7 too; 8 is missing
+    check = _check(line(config, _robot(world=World(servo_ids=ids))), config)
+    assert check.garbled == [7]
+    assert check.silent == [8]
+    assert 7 not in check.answered and len(check.answered) == 10
+    assert check.as_dict()["garbled"] == [7] and check.diagnosis is None
+
+
+def test_a_line_of_garbled_answers_says_so(line):
+    config = _config()
+    ids = ((1, 1, 1, 1), (2, 2, 2, 2), (3, 3, 3, 3))  # every configured ID but 1-3 missing
+    check = _check(line(config, _robot(world=World(servo_ids=ids))), config)
+    assert check.answered == [] and check.garbled == [1, 2, 3]
+    assert check.silent == list(range(4, 13))
+    assert check.diagnosis is not None
+    assert check.diagnosis.startswith("servos 1, 2, 3 answer garbled, the others not at all")
+    assert "wormctl scan" in check.diagnosis
