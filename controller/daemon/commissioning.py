@@ -155,6 +155,7 @@ class Commissioning:
         period_s: float,
         line: Callable[[], LineInfo],
         grip_fraction: float = DEFAULT_GRIP_FRACTION,
+        config_baud: int | None = None,
         sleep: Sleep = asyncio.sleep,
     ) -> None:
         """``config_map``: the config's servos, signs and limits (the procedures apply the
@@ -162,7 +163,8 @@ class Commissioning:
         ``line()``: the line as the profile records it; ``sleep``: the procedures' waits (in
         lockstep a mere yield: the goal packets are the simulator's clock); ``grip_fraction``:
         the grip current, as a fraction of stall, at which ``calibrate press`` measures the hold
-        (``grip.current_fraction_of_stall``)."""
+        (``grip.current_fraction_of_stall``); ``config_baud``: the config's ``bus.baud``, for
+        ``baud`` to say whether the config must change (None: not known)."""
         self._host = host
         self._bus = bus
         self._servo_map = config_map
@@ -172,7 +174,7 @@ class Commissioning:
         self._line = line
         self._sleep = sleep
         self._grip_fraction = grip_fraction
-        self._config_baud = bus.config.baud  # the config's bus.baud: the port opened at it
+        self._config_baud = config_baud
         self.job: Job | None = None
         self._task: asyncio.Task[dict[str, Any]] | None = None
         self._handlers: dict[str, Callable[[Args], Awaitable[dict[str, Any]]]] = {

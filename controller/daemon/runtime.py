@@ -245,6 +245,7 @@ class Runtime:
             period_s=self.period_s,
             line=self._line_info,
             grip_fraction=config.grip.current_fraction_of_stall,
+            config_baud=config.bus.baud,
             sleep=_yield if self.lockstep else asyncio.sleep,
         )
         self.profiles = ProfileUse(

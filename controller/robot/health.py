@@ -122,7 +122,6 @@ from dataclasses import dataclass, field
 from controller.bus.exchange import ReadOutcome
 from controller.robot.profile import Profile
 from controller.robot.segments import GRIP_LAG_DEG, Segment, ServoMap
-from wormcore.params import ServoSpec
 from wormcore.protocol import ReplyFlag
 from wormcore.settings import Section, spec
 
@@ -353,13 +352,10 @@ class HealthMonitor:
         servo_map: ServoMap,
         settings: HealthConfig,
         max_angle_deg: float,
-        servo_spec: ServoSpec | None = None,
         *,
         profile: Profile | None = None,
     ) -> None:
-        """``servo_spec`` is not used (nothing here is judged by the onboard model; callers that
-        still pass it need not change); ``profile``: as :meth:`use_profile`."""
-        del servo_spec
+        """``profile``: as :meth:`use_profile` (nothing here is judged by the onboard model)."""
         self.servo_map = servo_map
         self.settings = settings
         self.max_angle_deg = max_angle_deg

@@ -51,7 +51,7 @@ from sim.robot import SimRobot
 from tests.profiles import install_sim_profile
 from wormcore import protocol as p
 from wormcore.errors import BusLostError, ConfigError, TransportError
-from wormcore.params import Course, RobotParams, ServoSpec
+from wormcore.params import Course, RobotParams
 from wormcore.protocol import TorqueMode
 from wormcore.wire import CommandError
 
@@ -282,7 +282,7 @@ def test_a_real_tty_whose_other_end_is_gone_is_a_lost_bus() -> None:
 def test_reads_of_a_cycle_cut_short_by_the_loss_are_not_counted() -> None:
     servo_map = ServoMap.default(3)
     segments = make_segments(servo_map, 250.0, 180.0, 1)
-    monitor = HealthMonitor(servo_map, HealthConfig(dead_missed_cycles=4), 110.0, ServoSpec())
+    monitor = HealthMonitor(servo_map, HealthConfig(dead_missed_cycles=4), 110.0)
 
     def cycle(outcome: ReadOutcome, judge: bool = True) -> list[Any]:
         for sid in servo_map.all_ids:

@@ -226,7 +226,7 @@ def parts(tmp_path: Path, **sections: Any) -> tuple[Config, dict[str, Any]]:
     params = model_params(config)
     servo_map = servo_map_of(config.robot)
     segments = make_segments(servo_map, 250.0, 180.0, 1)
-    health = HealthMonitor(servo_map, config.health, 110.0, params.servo)
+    health = HealthMonitor(servo_map, config.health, 110.0)
     relearn = RelearnSupervisor(
         params,
         config.relearn,

@@ -26,7 +26,6 @@ from controller.daemon.schedule import (
 from controller.robot.health import HOST_LATE_SILENT_FACTOR, Failure, HealthMonitor
 from controller.robot.segments import ServoMap, make_segments
 from wormcore import protocol as proto
-from wormcore.params import ServoSpec
 
 PERIOD_S = 0.0657  # the six-segment robot's period at 115200 baud
 ANGLE_DEG = 40.0
@@ -107,7 +106,7 @@ class Robot:
     def __init__(self) -> None:
         self.map = ServoMap.default(6)
         self.segments = make_segments(self.map, 250.0, 180.0, 1)
-        self.health = HealthMonitor(self.map, HealthConfig(), 110.0, ServoSpec())
+        self.health = HealthMonitor(self.map, HealthConfig(), 110.0)
         self.bus = ScriptedBus(self.map)
         config = Config()
         self.schedule = ReadSchedule(
