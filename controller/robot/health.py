@@ -64,11 +64,13 @@ sample, and at the step's end:
 
 * A press sample is a cycle in which the segment presses (the executor's phase says it gripped,
   or the step is to press it and it grips now) held short of its goal, with every servo read,
-  the goal and the angle steady since the last cycle, and the servos' setpoints arrived at the
-  goal (no slewing current is judged): estimated from the fastest the segment was seen to move
-  (late, never early), or failing that every servo's current steady since the last cycle. A
-  servo's load is its current above its idle current (the profile's; without one, its
-  free-air current).
+  the angle steady since the last cycle, the goal for ``press.SETTLE_CYCLES`` cycles (a goal
+  written in one cycle shows whole in the currents two cycles later: in the cycle after it the
+  servos' readings, taken one after another as their currents fall or rise, disagree by
+  hundreds of mA), and the servos' setpoints arrived at the goal (no slewing current is
+  judged): estimated from the fastest the segment was seen to move (late, never early), or
+  failing that every servo's current steady since the last cycle. A servo's load is its current
+  above its idle current (the profile's; without one, its free-air current).
 * **Weak.** A servo whose load falls below ``weak_ratio`` of what its siblings' press says it
   should draw, by ``WEAK_MIN_DEFICIT_MA`` or more (``WEAK_MIN_DEFICIT_CALIBRATED_MA`` with a
   profile: noise on a light press is no weakness), with that at least ``press_min_load_ma``:
@@ -120,6 +122,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from controller.bus.exchange import ReadOutcome
+from controller.robot.press import SETTLE_CYCLES
 from controller.robot.profile import Profile
 from controller.robot.segments import GRIP_LAG_DEG, Segment, ServoMap
 from wormcore.protocol import ReplyFlag
@@ -149,8 +152,7 @@ FIGHT_MIN_SAMPLES = 3
 #: without a profile: uncalibrated servos' readings differ from one another as well as by noise.
 WEAK_MIN_DEFICIT_MA = 200.0
 #: ... and with a profile (each servo against its own curve, only the readings' noise is left):
-#: 3.75 standard deviations of the noisiest current reading the harness injects (40 mA), on a
-#: step's median, in ``step_evidence`` steps in a row.
+#: 3.75 standard deviations of the noisiest current reading the harness injects (40 mA).
 WEAK_MIN_DEFICIT_CALIBRATED_MA = 150.0
 #: A pressing servo below this fraction of what its siblings' press and its curve say ...
 WEAK_SUSPECT_RATIO = 0.9
@@ -294,6 +296,7 @@ class _SegmentEvidence:
     still: int = 0
     last_deg: float = math.nan
     last_goal_deg: float = math.nan
+    goal_still: int = 0  # cycles in a row its goal stood still (SETTLE_CYCLES: settled)
     unpressed_steps: int = 0
     unpressed_now: bool = False  # this step opened it to the limit without load
     weak_steps: int = 0
@@ -595,6 +598,10 @@ class HealthMonitor:
             first = math.isnan(seg_ev.last_goal_deg) and math.isnan(seg_ev.last_deg)
             goal_steady = first or abs(goal - seg_ev.last_goal_deg) < GOAL_STEADY_DEG
             angle_steady = first or abs(angle - seg_ev.last_deg) < ANGLE_STEADY_DEG
+            if first:
+                seg_ev.goal_still = SETTLE_CYCLES
+            else:
+                seg_ev.goal_still = seg_ev.goal_still + 1 if goal_steady else 0
             held = goal - angle > GRIP_LAG_DEG
             arrived = self._track_setpoint(seg_ev, angle, now_s)
             # pressing: the executor's phase says so from the cycle after the grip is felt; a
@@ -610,7 +617,7 @@ class HealthMonitor:
                     _steady(r.current_ma, self._servo[r.servo_id].last_current_ma)
                     for r in segment.servos
                 )
-                if presses and held and steady:
+                if presses and held and steady and seg_ev.goal_still >= SETTLE_CYCLES:
                     seg_ev.samples.append(self._press_sample(segment, goal - angle))
             if segment.gripping and held:
                 seg_ev.contact_deg, seg_ev.contact_step = angle, self.step

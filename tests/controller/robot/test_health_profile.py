@@ -177,6 +177,26 @@ def test_a_weak_servo_whose_current_reads_low_is_found_on_a_light_press():
     assert failure.kind == "weak" and failure.servos == (5,)
 
 
+def test_the_cycle_after_a_new_press_goal_is_not_judged():
+    robot = Robot(calibrated("model"))
+    robot.angles[2] = 74.0
+    pressing = [False, False, True, False, False, False]
+    deep = [40.0, 40.0, 86.0, 40.0, 40.0, 40.0]
+    light = [40.0, 40.0, 81.0, 40.0, 40.0, 40.0]
+    robot.press(2, 12.0)
+    assert all(robot.cycle(deep, pressing) == [] for _ in range(3))
+    assert robot.monitor.end_step(robot.segments, pressing, pressing) == []
+    # the goal backs off; in the cycle after, servo 10's reading is still far below its
+    # siblings' (the readings fall one after another), as steady as theirs
+    robot.press(2, 7.0, {10: 0.65})
+    assert robot.cycle(light, pressing) == []  # the goal changed this cycle
+    assert robot.cycle(light, pressing) == []  # one cycle after: not settled, not judged
+    assert robot.monitor.end_step(robot.segments, pressing, pressing) == []
+    # the same reading with the goal settled is a weak servo
+    (failure,) = robot.cycle(light, pressing)
+    assert failure.kind == "weak" and failure.servos == (10,)
+
+
 def test_a_servo_short_of_its_press_step_after_step_is_suspect_not_failed():
     robot = Robot(calibrated("gain"))
     robot.angles[3] = 74.0
