@@ -696,11 +696,13 @@ async def _search(driver: Driver, k: int, s: _PressSettings) -> tuple[float, flo
         else:
             over = 0
             stopped.clear()
-    # at the limit: does it get there?
+    # at the limit: does it get there? Held, a free segment stands at its goal (the moving lag
+    # of the search is gone), so a settled lag over contact_lag_deg is a wall just inside the
+    # limit, met in the last cycles before it (too few to tell while moving)
     settled = await driver.hold({k: goal}, s.settle_s)
     angle = driver.angle_deg(k, settled[-1])
-    if goal - angle > s.contact_lag_deg + (statistics.median(lags) if lags else 0.0):
-        return goal, angle  # a wall just inside the limit
+    if goal - angle > s.contact_lag_deg:
+        return goal, angle
     return goal, None
 
 

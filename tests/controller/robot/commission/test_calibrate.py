@@ -354,6 +354,24 @@ def test_press_records_a_wall_out_of_reach_as_no_wall() -> None:
     assert all_off_at_full_torque(run.torque_after)
 
 
+@pytest.mark.parametrize("period_s", [PERIOD_S, 0.0657])  # 0.0657: the harness's period
+def test_press_finds_a_wall_just_inside_the_limit(period_s: float) -> None:
+    # a 270 mm pipe: the wall at 106.3 deg, 3.7 deg inside the 110 deg limit; at 0.0657 s a
+    # cycle the search's goal reaches the limit two cycles after the segment meets the wall
+    params = RobotParams(n_segments=2, course=Course(wall_width_mm=270.0))
+    wall_deg = contact_angle_deg(270.0, params.geometry)
+    line = SimCalibrationLine(SimRobot(params, lockstep_s=period_s, seed=5), LIMITS_DEG, "c270")
+    try:
+        zero = asyncio.run(line.zero())
+        press = asyncio.run(line.press(zero.profile))
+    finally:
+        line.close()
+    for k in range(2):
+        contact = press.profile.contact_deg(k)
+        assert contact is not None and contact == pytest.approx(wall_deg, abs=0.5), k
+    assert not any("no wall within reach" in note for note in press.profile.notes)
+
+
 def test_press_again_on_one_segment_keeps_the_others() -> None:
     profile = calibrated("model").profile
     line = SimLine(3)
