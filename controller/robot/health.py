@@ -74,10 +74,10 @@ sample, and at the step's end:
 * **Weak.** A servo whose load falls below ``weak_ratio`` of what its siblings' press says it
   should draw, by ``WEAK_MIN_DEFICIT_MA`` or more (``WEAK_MIN_DEFICIT_CALIBRATED_MA`` with a
   profile: noise on a light press is no weakness), with that at least ``press_min_load_ma``:
-  "weak". What the siblings' press says: without a profile
-  their median load; with one, their loads each against its own calibrated curve at the press
-  depth (the goal's distance beyond where the wall stops the segment, clipped to the deepest
-  press calibrated, where each servo's own measurement holds), times this servo's curve there:
+  "weak". What the siblings' press says: without a profile their median load; with one, their
+  loads each against its own calibrated curve at the press depth (the goal's distance beyond
+  where the wall stops the segment, clipped to the deepest press calibrated, where each servo's
+  own measurement holds), times this servo's curve there:
   a servo whose current reads high or low, as calibrated, is judged by its own scale; and never
   more than the stall current allows. With a profile the whole segment is also judged against
   its curve (the profile's ``expected_load_ma`` at the press depth; beyond the calibrated
