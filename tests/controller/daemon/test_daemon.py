@@ -191,15 +191,20 @@ async def test_estop_turns_every_servo_off(short_dir):
 # the gait for that pipe. Neither run changes the config: the grips are found by current.
 @pytest.mark.parametrize(("wall_mm", "gait"), [(230.0, "two-motion"), (270.0, "regressive-wave")])
 async def test_grip_by_current_on_walls_of_other_widths(short_dir, wall_mm, gait):
-    robot = robot_on(wall_mm)
+    # in lockstep, so the same cycles are judged on any machine (on the real clock the odometry
+    # after 4 s read 380 of 422 mm one run in two, and 420 the other)
+    robot = SimRobot(RobotParams(course=Course(wall_width_mm=wall_mm)), lockstep_s=0.03)
     name = f"e2e-wall{int(wall_mm)}"
-    async with running(make_config(short_dir, name), robot) as (path, _task):
+    config = make_config(short_dir, name, loop={"clock": "lockstep"})
+    async with running(config, robot) as (path, _task):
         grips = set()
         await call(path, "walk", gait=gait)
-        for _ in range(40):
+        for _ in range(4000):
             status = await call(path, "status")
             grips |= {seg["index"] for seg in status["segments"] if seg["gripping"]}
-            await asyncio.sleep(0.1)
+            if status["loop"]["cycles"] >= 133:  # 4 s
+                break
+            await asyncio.sleep(0.001)
         assert grips == set(range(6))  # every segment found the wall by its current
         assert robot.true_position_mm > 100.0, status
         assert status["loop"]["step_timeouts"] == 0
